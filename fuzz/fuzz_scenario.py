@@ -18,7 +18,7 @@ import atheris
 with atheris.instrument_imports(include=["shared.scenario"]):
     from shared.scenario import Scenario, ScenarioError, load
 
-# What shared.experiment.overrides_from can give, valid and not.
+# What shared.scenario_flags.overrides_from can give, valid and not.
 OVERRIDES = [{}, {"channel.delay": 0.1}, {"observer.kind": "finite-difference"},
              {"duration": 1.0, "seed": 3, "controller": "pd"}, {"channel.delay": -1.0, "observer.kind": "nope"}]
 _DIR = tempfile.mkdtemp(prefix="fuzz-scenario-")

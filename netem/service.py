@@ -27,12 +27,14 @@ from dataclasses import asdict, replace
 
 import zenoh
 
-from shared.blocks.channel import ChannelParams, DelayLine
+from netem.lockstep import LockstepDirection, ProxyClock
+from shared.blocks.channel import ChannelParams, DelayLine, direction
 from shared.transport.codec import DecodeError, DropCounter, peek_header
 from shared.transport.keys import Keys
+from shared.transport.lockstep import add_clock_argument, clock_from
 from shared.transport.publish import declare_control_publisher
 from shared.transport.router import install_stop_handlers
-from shared.transport.rtloop import percentiles
+from shared.transport.rtloop import ms_summary
 from shared.transport.zenoh_cli import add_zenoh_arguments, config_from_args, keys_from_args
 
 log = logging.getLogger("teleop.netem")
@@ -61,12 +63,6 @@ def parse_settings(text: str | bytes, current: ChannelParams) -> ChannelParams:
         raise ValueError(f"{', '.join(changes)}: number too large") from None
     return replace(current, **changes)  # ChannelParams validates ranges, naming the field
 
-
-def _ms(values: list[float]) -> dict[str, float | None]:
-    if not values:
-        return {"p50": None, "p99": None, "max": None}
-    p50, p99, pmax = percentiles(values, [50, 99, 100])
-    return {"p50": round(p50 * 1e3, 4), "p99": round(p99 * 1e3, 4), "max": round(pmax * 1e3, 4)}
 
 
 class Direction:
@@ -169,29 +165,30 @@ class Direction:
             c = self.line.counts
             counts = {"received": c.received, "released": c.released, "dropped": c.dropped, "held": c.held}
         return {**counts, "undecodable": undecodable, "window_released": len(holds),
-                "hold_ms": _ms(holds), "age_ms": _ms(ages), "wake_late_ms": _ms(late),
-                "release_ms": _ms(put)}
+                "hold_ms": ms_summary(holds), "age_ms": ms_summary(ages), "wake_late_ms": ms_summary(late),
+                "release_ms": ms_summary(put)}
 
 
 class Netem:
     """The proxy: two directions sharing one set of settings."""
 
-    def __init__(self, session: zenoh.Session, prefix: str, params: ChannelParams) -> None:
+    def __init__(self, session: zenoh.Session, prefix: str, params: ChannelParams, clock: str = "realtime") -> None:
         self.keys, self.params, self._lock = Keys(prefix), params, threading.Lock()
         k = self.keys
-        self.dirs = {
-            "master/state": Direction(session, k.master_state, k.link_master_state, params),
-            # Its own loss/jitter draws: a seed shared by both directions would drop in lockstep.
-            "slave/state": Direction(session, k.slave_state, k.link_slave_state, self._slave(params)),
-        }
+        self.dirs: dict[str, Direction | LockstepDirection]
+        if clock == "lockstep":
+            self.dirs = {"master/state": LockstepDirection(session, k.link_master_state, direction(params, "down")),
+                         "slave/state": LockstepDirection(session, k.link_slave_state, direction(params, "up"))}
+        else:
+            self.dirs = {
+                "master/state": Direction(session, k.master_state, k.link_master_state, direction(params, "down")),
+                "slave/state": Direction(session, k.slave_state, k.link_slave_state, direction(params, "up")),
+            }
+        self.clock: ProxyClock | None = None
         self._stats_pub = session.declare_publisher(k.stats("netem"))
         self.drops = DropCounter("netem", logger=log)
         self._put_sub = session.declare_subscriber(k.netem_config, self._on_put)
         self._queryable = session.declare_queryable(k.netem_config, self._on_query)
-
-    @staticmethod
-    def _slave(p: ChannelParams) -> ChannelParams:
-        return replace(p, seed=p.seed + 1)
 
     def settings(self) -> dict:
         return asdict(self.params)
@@ -200,8 +197,8 @@ class Netem:
         """Validate and apply settings JSON to both directions at once; ValueError changes nothing."""
         with self._lock:
             new = parse_settings(text, self.params)
-            self.dirs["master/state"].configure(new)
-            self.dirs["slave/state"].configure(self._slave(new))
+            self.dirs["master/state"].configure(direction(new, "down"))
+            self.dirs["slave/state"].configure(direction(new, "up"))
             self.params = new
         log.info("settings %s", json.dumps(self.settings()))
         return new
@@ -234,6 +231,8 @@ class Netem:
         self.drops.flush()
         stats = {"t": time.time(), "settings": self.settings(), "drops": self.drops.totals,
                  **{name: d.stats() for name, d in self.dirs.items()}}
+        if self.clock is not None:
+            stats["clock"] = self.clock.status()
         self._stats_pub.put(json.dumps(stats))
         return stats
 
@@ -251,7 +250,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--delay", type=float, default=None, help="one-way delay in s (env TELEOP_DELAY; 0)")
     parser.add_argument("--jitter", type=float, default=0.0, help="extra uniform delay in [0, jitter] s")
     parser.add_argument("--loss", type=float, default=0.0, help="drop probability in [0, 1]")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the jitter and loss draws")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="the run's seed: each direction draws its jitter and loss from its own stream of it, "
+                             "as the in-process experiment with that scenario seed does")
+    add_clock_argument(parser)
+    parser.add_argument("--dt", type=float, default=0.001, help="lockstep: the step's period in s (the scenario's dt)")
+    parser.add_argument("--duration", type=float, default=None,
+                        help="lockstep: stop stepping after this many simulated seconds (default: never)")
     add_zenoh_arguments(parser)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s netem %(levelname)s %(message)s")
@@ -259,6 +264,11 @@ def main(argv: list[str] | None = None) -> int:
         delay = _env_delay() if args.delay is None else args.delay
         params = ChannelParams(delay=delay, jitter=args.jitter, loss=args.loss, seed=args.seed)
         conf = config_from_args(args)
+        clock = clock_from(args)
+        if not (args.dt > 0 and math.isfinite(args.dt)):
+            raise ValueError(f"--dt {args.dt!r}: must be a positive number of seconds")
+        if args.duration is not None and not args.duration >= 0:
+            raise ValueError(f"--duration {args.duration!r}: must be >= 0 s")
     except (ValueError, zenoh.ZError) as e:
         print(f"teleop netem: {e}", file=sys.stderr)
         return 2
@@ -266,14 +276,20 @@ def main(argv: list[str] | None = None) -> int:
     install_stop_handlers(stop)
     zenoh.init_log_from_env_or("error")
     with zenoh.open(conf) as session:
-        netem = Netem(session, args.prefix, params)
-        threads = [threading.Thread(target=d.run, args=(stop,), name=f"release {name}")
-                   for name, d in netem.dirs.items()]
+        netem = Netem(session, args.prefix, params, clock)
+        if clock == "lockstep":
+            steps = None if args.duration is None else int(round(args.duration / args.dt))
+            netem.clock = ProxyClock(session, netem.keys, netem.dirs["master/state"], netem.dirs["slave/state"],
+                                     args.dt, steps)
+            threads = [threading.Thread(target=netem.clock.run, args=(stop,), name="lockstep clock")]
+        else:
+            threads = [threading.Thread(target=d.run, args=(stop,), name=f"release {name}")
+                       for name, d in netem.dirs.items()]
         for t in threads:
             t.start()
         try:
             token = session.liveliness().declare_token(keys_from_args(args).alive("netem"))
-            log.info("ready, settings %s", json.dumps(netem.settings()))
+            log.info("ready, %s clock, settings %s", clock, json.dumps(netem.settings()))
             while not stop.wait(1.0):
                 netem.publish_stats()
             token.undeclare()

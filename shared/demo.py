@@ -23,11 +23,15 @@ import threading
 import time
 from dataclasses import dataclass
 
+import msgspec
 import zenoh
 
 from shared.analysis import live
-from shared.scenario import ScenarioError, load
+from shared.analysis.series import Recorder
+from shared.messages import MasterState, SlaveState
+from shared.scenario import Scenario, ScenarioError, load
 from shared.transport.keys import Keys
+from shared.transport.lockstep import SeqStream
 
 # SIGTERM to SIGKILL. A service has closed its session ~10 ms after SIGTERM; what follows is the
 # interpreter's teardown (0.3-1 s on a loaded 2-core machine, module GC), harmless to cut short. 1 s
@@ -166,12 +170,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--web-port", type=int, default=8080, help="web UI port (busy: the next free one)")
     ap.add_argument("--summary-json", metavar="FILE", help="also write the summary as JSON")
     ap.add_argument("--record", metavar="FILE", help="record every stream into this MCAP file (teleop record)")
+    ap.add_argument("--lockstep", action="store_true",
+                    help="run on the lockstep clock: the proxy steps the sites, the run computes what "
+                         "`teleop experiment` computes, at whatever speed the host allows")
     args = ap.parse_args(argv)
     try:
-        delay = load(args.scenario).channel.delay if args.delay is None else args.delay
+        scenario = load(args.scenario, {k: v for k, v in (("channel.delay", args.delay),
+                                                          ("duration", args.duration)) if v is not None})
     except ScenarioError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    delay = scenario.channel.delay
     port = pick_port(args.port)
     endpoint = f"tcp/127.0.0.1:{port}"
     busy = f" (port {args.port} is busy)" if args.port and port != args.port else ""
@@ -187,8 +196,17 @@ def main(argv: list[str] | None = None) -> int:
     try:
         children.append(start("router", ["--listen", endpoint]))
         conn = ["-e", endpoint]
-        children.append(start("netem", [*conn, "--delay", str(delay)]))
-        children += [start(n, [*conn, "--scenario", args.scenario]) for n in ("slave", "master")]
+        if args.lockstep:
+            c = scenario.channel
+            clock = ["--clock", "lockstep"]
+            children.append(start("netem", [*conn, *clock, "--delay", repr(delay), "--jitter", repr(c.jitter),
+                                             "--loss", repr(c.loss), "--seed", str(scenario.seed), "--dt",
+                                             repr(scenario.dt), *(["--duration", repr(args.duration)]
+                                                                  if args.duration else [])]))
+        else:
+            clock = []
+            children.append(start("netem", [*conn, "--delay", str(delay)]))
+        children += [start(n, [*conn, *clock, "--scenario", args.scenario]) for n in ("slave", "master")]
         if args.record:
             # The recorder is one more participant on the bus, the same program a remote host would run.
             children.append(start("record", [*conn, "--out", args.record, "--scenario", args.scenario]))
@@ -198,7 +216,8 @@ def main(argv: list[str] | None = None) -> int:
         session = _open(endpoint, stop)
         if session is None and not stop.is_set():
             say("demo", f"cannot connect to the router on {endpoint}")
-        rc = run(args, delay, session, children, stop) if session is not None else None if stop.is_set() else 1
+        runner = run_lockstep if args.lockstep else run
+        rc = runner(args, scenario, session, children, stop) if session is not None else None if stop.is_set() else 1
     finally:
         t_stop = time.monotonic()
         if session is not None:
@@ -208,12 +227,13 @@ def main(argv: list[str] | None = None) -> int:
     return rc or 0
 
 
-def run(args: argparse.Namespace, delay: float, session: zenoh.Session, children: list[Child],
+def run(args: argparse.Namespace, scenario: Scenario, session: zenoh.Session, children: list[Child],
         stop: threading.Event) -> int | None:
     """Wait for the services, then run until ``stop``, the duration, or a child's death.
 
     Returns 0 (duration done), 1 (a child died, or the services did not come up), None (stopped).
     """
+    delay = scenario.channel.delay
     keys, stream, stats = Keys(), live.StreamRecorder(), live.StatsRecorder()
     subs = [session.declare_subscriber(keys.slave_state, stream), session.declare_subscriber(keys.all_stats, stats)]
     missing = wait_ready(session, keys, {"netem", "slave", "master"}, children, stop)
@@ -244,6 +264,60 @@ def run(args: argparse.Namespace, delay: float, session: zenoh.Session, children
                     json.dump(summary, f, indent=2)
             return 0
     return None
+
+
+def run_lockstep(args: argparse.Namespace, scenario: Scenario, session: zenoh.Session, children: list[Child],
+                 stop: threading.Event) -> int | None:
+    """Wait for the services, then until the proxy has stepped ``--duration`` (or ``stop``, or a
+    child's death); then the experiment's summary of the run, from the messages the sites published.
+
+    Returns 0 (duration done), 1 (a child died, or the services did not come up), None (stopped).
+    """
+    keys, streams = Keys(), {"master": SeqStream(), "slave": SeqStream()}
+    subs = [session.declare_subscriber(keys.master_state, streams["master"]),
+            session.declare_subscriber(keys.slave_state, streams["slave"])]
+    missing = wait_ready(session, keys, {"netem", "slave", "master"}, children, stop)
+    if missing and not stop.is_set() and not dead(children):
+        say("demo", f"not up after 90 s: {', '.join(sorted(missing))}")
+        return 1
+    steps = int(round(scenario.duration / scenario.dt)) if args.duration else None
+    say("demo", "all services up, lockstep clock" + (f", running {steps} steps ({args.duration:g} s simulated)"
+                                                     if steps else ", Ctrl-C stops"))
+    t0, shown = time.monotonic(), 0.0
+    while not stop.wait(0.05):
+        if c := dead(children):
+            say("demo", f"{c.name} exited unexpectedly (status {c.proc.returncode}): stopping all")
+            return 1
+        done = min(len(s) for s in streams.values())
+        if time.monotonic() - shown >= 5.0:
+            shown = time.monotonic()
+            say("demo", f"step {done}" + (f" of {steps}" if steps else ""))
+        if steps is not None and done >= steps:
+            wall = time.monotonic() - t0
+            for sub in subs:
+                sub.undeclare()
+            # Imported here: only this summary needs the experiment's metrics (and their plotting imports).
+            from shared.experiment import jsonable, run_metrics, summary_line
+
+            m = run_metrics(scenario, lockstep_series(streams["master"].messages()[:steps],
+                                                      streams["slave"].messages()[:steps], scenario.dt),
+                            scenario.duration / wall)
+            say("demo", summary_line(scenario.name, m))
+            say("demo", f"{steps} steps in {wall:.1f} s of wall time, {wall / steps * 1e3:.2f} ms a step")
+            if args.summary_json:
+                with open(args.summary_json, "w") as f:
+                    json.dump(jsonable(m), f, indent=2)
+            return 0
+    return None
+
+
+def lockstep_series(master: list[bytes], slave: list[bytes], dt: float) -> dict:
+    """The run's series, as the in-process experiment keeps them, from the sites' messages."""
+    rec = Recorder()
+    dm, ds = msgspec.msgpack.Decoder(MasterState), msgspec.msgpack.Decoder(SlaveState)
+    for k, (mb, sb) in enumerate(zip(master, slave, strict=True)):
+        rec.add(k * dt, dm.decode(mb), ds.decode(sb))
+    return rec.arrays()
 
 
 def _open(endpoint: str, stop: threading.Event) -> zenoh.Session | None:

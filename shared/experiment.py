@@ -23,7 +23,9 @@ from shared.analysis import figures, metrics, stability
 from shared.analysis.outdir import atomic_files
 from shared.analysis.series import Recorder, first_nonfinite
 from shared.scenario import Scenario, ScenarioError, load
+from shared.scenario_flags import add_override_flags, overrides_from
 from shared.teleop import Teleop, build, matrix
+from shared.transport.codec import encode
 
 
 class SimulationError(RuntimeError):
@@ -35,10 +37,18 @@ class Result:
     scenario: Scenario
     series: dict[str, np.ndarray]
     metrics: dict[str, object]
+    #: Every tick's (master, slave) messages as the services encode them (``keep_messages``), for a
+    #: record with every field of every message; None: the record is rebuilt from the series.
+    messages: list[tuple[bytes, bytes]] | None = None
 
 
-def run(*, scenario: Scenario, progress: bool = False) -> Result:
+def run(*, scenario: Scenario, progress: bool = False, keep_messages: bool = False) -> Result:
     """Run ``scenario`` to its end.
+
+    Args:
+        scenario: What to run.
+        progress: Show a progress bar on stderr.
+        keep_messages: Keep every message, encoded (``Result.messages``): about 1 kB a tick.
 
     Raises:
         ScenarioError: the scenario cannot be built.
@@ -47,31 +57,42 @@ def run(*, scenario: Scenario, progress: bool = False) -> Result:
     loop = build(scenario)
     dt, steps = scenario.dt, int(round(scenario.duration / scenario.dt))
     rec = Recorder()
+    messages: list[tuple[bytes, bytes]] | None = [] if keep_messages else None
     ticks = tqdm(range(steps), desc=scenario.name, unit="step", unit_scale=True, disable=not progress,
                  mininterval=0.5, file=sys.stderr)
     wall0 = time.perf_counter()
     # Divergence is detected and reported below, with its step and signal; numpy's own overflow
     # warnings would only bury that message.
     with np.errstate(all="ignore"):
-        _loop(loop, ticks, rec, dt)
+        _loop(loop, ticks, rec, dt, messages)
     wall = time.perf_counter() - wall0
     series = rec.arrays()
     if bad := first_nonfinite({k: v[-(steps % Recorder.CHUNK or Recorder.CHUNK):] for k, v in series.items()}):
         _raise_nonfinite(bad, steps - (steps % Recorder.CHUNK or Recorder.CHUNK), dt)
-    n = loop.slave.robot.n
-    m = metrics.compute(series, K_p=matrix(scenario.slave.K_p, n, "slave.K_p"), delay_s=scenario.channel.delay, dt=dt)
-    m["realtime_factor"] = scenario.duration / wall
+    return Result(scenario, series, run_metrics(scenario, series, scenario.duration / wall), messages)
+
+
+def run_metrics(scenario: Scenario, series: dict[str, np.ndarray], realtime_factor: float) -> dict[str, object]:
+    """The metrics of a run's series (``metrics.json``): the same for the in-process loop and a
+    distributed lockstep run of the same scenario, but for ``realtime_factor``."""
+    n = series["q_m"].shape[1] if series["q_m"].ndim == 2 else 1
+    m = metrics.compute(series, K_p=matrix(scenario.slave.K_p, n, "slave.K_p"), delay_s=scenario.channel.delay,
+                        dt=scenario.dt)
+    m["realtime_factor"] = realtime_factor
     m["llewellyn"] = {k: v for k, v in stability.report_dict(scenario).items() if k in ("band_hz", "holds", "t_max_s")}
     m["delay_s"] = scenario.channel.delay
-    m["steps"] = steps
-    return Result(scenario, series, m)
+    m["steps"] = len(series["t"])
+    return m
 
 
-def _loop(loop: Teleop, ticks: Iterable[int], rec: Recorder, dt: float) -> None:
+def _loop(loop: Teleop, ticks: Iterable[int], rec: Recorder, dt: float,
+          messages: list[tuple[bytes, bytes]] | None) -> None:
     for k in ticks:
         t = k * dt
         m_msg, s_msg = loop.step(t)
         rec.add(t, m_msg, s_msg)
+        if messages is not None:
+            messages.append((encode(m_msg), encode(s_msg)))
         if (k + 1) % Recorder.CHUNK == 0 and (bad := first_nonfinite(rec.last_chunk())):
             _raise_nonfinite(bad, k + 1 - Recorder.CHUNK, dt)
 
@@ -85,7 +106,7 @@ def _raise_nonfinite(bad: tuple[str, int], offset: int, dt: float) -> None:
 def write(result: Result, out: Path) -> list[Path]:
     """Write the run's outputs into ``out``, each file complete or not at all."""
     with atomic_files(out) as (tmp, written):
-        (tmp / "metrics.json").write_text(json.dumps(_jsonable(result.metrics), indent=2) + "\n")
+        (tmp / "metrics.json").write_text(json.dumps(jsonable(result.metrics), indent=2) + "\n")
         np.savez_compressed(tmp / "timeseries.npz", **result.series)
         (tmp / "scenario.json").write_text(json.dumps(asdict(result.scenario), indent=2) + "\n")
         drawn = figures.paper_figures(result.series, title=result.scenario.name,
@@ -98,36 +119,16 @@ def write(result: Result, out: Path) -> list[Path]:
     return written
 
 
-def _jsonable(x: object) -> object:
+def jsonable(x: object) -> object:
     if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
+        return {k: jsonable(v) for k, v in x.items()}
     if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
+        return [jsonable(v) for v in x]
     if isinstance(x, float):
         return None if not np.isfinite(x) else round(x, 9)
     if isinstance(x, np.floating | np.integer | np.bool_):
-        return _jsonable(x.item())
+        return jsonable(x.item())
     return x
-
-
-def add_override_flags(ap: argparse.ArgumentParser, *, scenario_required: bool = True) -> None:
-    """Flags shared by every command that takes a scenario."""
-    if scenario_required:
-        ap.add_argument("--scenario", required=True, help="a built-in name or a TOML file")
-    else:
-        ap.add_argument("--scenario", default="paper-2dof-sine",
-                        help="a built-in name or a TOML file (default: %(default)s)")
-    ap.add_argument("--delay", type=float, help="one-way delay T in seconds (both directions)")
-    ap.add_argument("--duration", type=float, help="simulated seconds")
-    ap.add_argument("--seed", type=int, help="seed of sensors, channel and random signals")
-    ap.add_argument("--controller", help="slave control law (default: the scenario's)")
-    ap.add_argument("--observer", help="super-twisting | finite-difference")
-
-
-def overrides_from(args: argparse.Namespace) -> dict[str, object]:
-    pairs = {"channel.delay": args.delay, "duration": args.duration, "seed": args.seed,
-             "controller": args.controller, "observer.kind": args.observer}
-    return {k: v for k, v in pairs.items() if v is not None}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -138,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     try:
         scenario = load(args.scenario, overrides_from(args))
-        result = run(scenario=scenario, progress=not args.no_progress and sys.stderr.isatty())
+        result = run(scenario=scenario, progress=not args.no_progress and sys.stderr.isatty(), keep_messages=True)
     except ScenarioError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -146,12 +147,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     write(result, args.out)
-    m = result.metrics
-    print(f"{scenario.name}: tracking_nrmse {m['tracking_nrmse']:.4f}, "
-          f"velocity_rmse observer {_fmt(m['velocity_rmse_observer'])} vs fd {_fmt(m['velocity_rmse_fd'])} rad/s, "
-          f"{m['realtime_factor']:.0f}x real time")
+    print(summary_line(scenario.name, result.metrics))
     print(f"wrote {args.out}/metrics.json, timeseries.npz and figures (positions.png, velocities.png, ...)")
     return 0
+
+
+def summary_line(name: str, m: dict) -> str:
+    """The one line a run's metrics are summed up in (``teleop experiment``, ``teleop demo --lockstep``)."""
+    return (f"{name}: tracking_nrmse {m['tracking_nrmse']:.4f}, "
+            f"velocity_rmse observer {_fmt(m['velocity_rmse_observer'])} vs fd {_fmt(m['velocity_rmse_fd'])} rad/s, "
+            f"{m['realtime_factor']:.1f}x real time")
 
 
 def _fmt(values: object) -> str:

@@ -165,7 +165,7 @@ def write_run(res: CaseResult, folder: Path) -> Path:
 
     A diverged run is recorded too, up to where it stopped: its record is where to look why.
     """
-    from shared.experiment import _jsonable
+    from shared.experiment import jsonable
     from shared.record.experiment_record import write_experiment_record
 
     folder.mkdir(parents=True, exist_ok=True)
@@ -173,7 +173,7 @@ def write_run(res: CaseResult, folder: Path) -> Path:
     tmp = folder / f".record.mcap.partial-{os.getpid()}"
     write_experiment_record(res, tmp)
     os.replace(tmp, folder / "record.mcap")
-    (folder / "metrics.json").write_text(json.dumps(_jsonable({**res.metrics, "error": res.error}), indent=2) + "\n")
+    (folder / "metrics.json").write_text(json.dumps(jsonable({**res.metrics, "error": res.error}), indent=2) + "\n")
     return folder / "record.mcap"
 
 

@@ -26,7 +26,7 @@ from numba import njit
 
 from shared import robots
 from shared.blocks import pd_controller, tdpa_controller, wave_controller
-from shared.blocks.channel import ChannelParams, DelayLine
+from shared.blocks.channel import ChannelParams, DelayLine, direction
 from shared.blocks.environment import Wall
 from shared.blocks.law import MasterLaw, MasterOutput, Remote, SlaveLaw, SlaveOutput
 from shared.blocks.master_controller import MasterImpedance, MasterImpedanceParams
@@ -44,6 +44,7 @@ from shared.blocks.slave_controller import MasterReference, SlaveISMC, SlaveISMC
 from shared.messages import MasterState, OperatorCommand, SlaveState
 from shared.robots import Robot
 from shared.scenario import MatrixSpec, RobotConfig, Scenario, ScenarioError, replace_tables
+from shared.seeds import stream_seed
 
 # --- scenario → blocks ---------------------------------------------------------------------------
 
@@ -386,8 +387,8 @@ class SlaveSite:
         self.plant = Plant(self.robot, dt)
         self.estimator = make_estimator(scenario, estimator_kind(scenario), n)
         self.baseline = make_estimator(scenario, "finite-difference", n)
-        self.encoder = Encoder(scenario.encoder, n, seed=scenario.seed * 7919 + 1)
-        self.force_sensor = ForceSensor(scenario.force_sensor, m, seed=scenario.seed * 7919 + 2)
+        self.encoder = Encoder(scenario.encoder, n, seed=stream_seed(scenario.seed, "encoder"))
+        self.force_sensor = ForceSensor(scenario.force_sensor, m, seed=stream_seed(scenario.seed, "force_sensor"))
         try:
             self.wall = Wall(scenario.wall, m)
         except ValueError as exc:
@@ -646,6 +647,7 @@ def build(scenario: Scenario) -> Teleop:
     if master.robot.n != slave.robot.n:
         raise ScenarioError("slave.robot", slave.robot.name, f"has {slave.robot.n} joints, the master {master.robot.n}")
     c = scenario.channel
-    down = DelayLine[MasterState](ChannelParams(c.delay, c.jitter, c.loss, scenario.seed * 7919 + 3))
-    up = DelayLine[SlaveState](ChannelParams(c.delay, c.jitter, c.loss, scenario.seed * 7919 + 4))
+    params = ChannelParams(c.delay, c.jitter, c.loss, scenario.seed)
+    down = DelayLine[MasterState](direction(params, "down"))
+    up = DelayLine[SlaveState](direction(params, "up"))
     return Teleop(master, slave, down, up)

@@ -40,7 +40,7 @@ import pytest
 
 from shared.messages import MasterState, SlaveState
 from shared.transport.keys import Keys
-from tests.support import free_port
+from tests.harness.net import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 K = Keys("teleop")

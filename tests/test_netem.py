@@ -21,7 +21,7 @@ from shared.transport.codec import encode, master_state_decoder, peek_header
 from shared.transport.keys import Keys
 from shared.transport.publish import PayloadQueue, declare_control_publisher
 from shared.transport.rtloop import RtLoop
-from tests.support import free_endpoint, wait_for, zconf
+from tests.harness.net import free_endpoint, wait_for, zconf
 
 ROOT = Path(__file__).resolve().parents[1]
 K = Keys("teleop")

@@ -34,7 +34,7 @@ from shared.scenario import load
 from shared.transport.codec import encode, peek_header
 from shared.transport.keys import Keys
 from shared.transport.publish import declare_control_publisher
-from tests.support import free_port, wait_for
+from tests.harness.net import free_port, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 K = Keys("teleop")

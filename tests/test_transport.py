@@ -35,7 +35,7 @@ from shared.transport.keys import Keys
 from shared.transport.publish import LatestValue, PayloadQueue, declare_control_publisher, stats_publisher
 from shared.transport.rtloop import LoopStats, RtLoop, percentiles
 from shared.transport.service import SimClock
-from tests.support import free_endpoint, wait_for, zconf
+from tests.harness.net import free_endpoint, wait_for, zconf
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -31,8 +31,8 @@ from shared.record.mcap_reader import read_record
 from shared.scenario import load
 from shared.transport.codec import encode, master_state_decoder, operator_command_decoder, slave_state_decoder
 from shared.transport.keys import Keys
+from tests.harness.net import free_port, zconf
 from tests.record_gaps import judge_gaps
-from tests.support import free_port, zconf
 from tests.test_services import conditions, windows_between
 from web.app import WebApp
 from web.bus import Bus

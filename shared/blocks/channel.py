@@ -14,6 +14,8 @@ from collections import deque
 from dataclasses import dataclass, replace
 from typing import Generic, TypeVar
 
+from shared.seeds import stream_seed
+
 Item = TypeVar("Item")
 
 # Release times are compared with a tolerance so that a delay of exactly k samples releases on
@@ -49,6 +51,13 @@ class ChannelParams:
             raise ValueError(f"loss = {self.loss!r}: must be a probability in [0, 1]")
         if not isinstance(self.seed, int) or isinstance(self.seed, bool):
             raise ValueError(f"seed = {self.seed!r}: must be an integer")
+
+
+def direction(params: ChannelParams, stream: str) -> ChannelParams:
+    """The settings of one direction (``down``: master -> slave, ``up``: slave -> master): the
+    channel's, with that direction's own draws (:func:`shared.seeds.stream_seed`), so that the two
+    never drop or jitter in step."""
+    return replace(params, seed=stream_seed(params.seed, stream))
 
 
 @dataclass

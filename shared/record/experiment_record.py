@@ -1,11 +1,13 @@
 """``record.mcap`` of an in-process experiment, written next to its ``metrics.json``.
 
-The experiment keeps its run as series (``shared/analysis/series.py``), not as messages, so the
-record's ``/master/state`` and ``/slave/state`` messages are rebuilt from the series, one per tick,
-with every field the series hold (floats exact). What the series do not keep is not invented:
-``seq`` is the tick index, ``t_send`` the simulated time, ``echo_seq``/``echo_t_send`` are the
-"none" defaults (-1/null), and there are no ``/link/*`` channels (the in-process channel is a
-delay line whose output the slave's ``q_ref`` already shows).
+``teleop experiment`` keeps every message of its run (``run(keep_messages=True)``), and the
+record's ``/master/state`` and ``/slave/state`` hold them whole: the same messages, field for
+field, that a lockstep run of the services publishes (``seq`` is the tick, ``t_send`` the
+simulated time). A run that kept only its series (a sweep's) has its messages rebuilt from them,
+with every field the series hold (floats exact); what they do not keep is not invented: the
+``echo_*`` fields are the "none" defaults (-1/null), the energy and wave fields empty. There are
+no ``/link/*`` channels (the in-process channel is a delay line whose output the slave's
+``q_ref`` already shows).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+import msgspec
 from mcap.writer import CompressionType
 
 from shared.analysis.series import MASTER_FIELDS, SLAVE_FIELDS, SLAVE_FLAGS
@@ -27,6 +30,7 @@ if TYPE_CHECKING:
     from shared.sweep import CaseResult
 
 MASTER_TOPIC, SLAVE_TOPIC = topic_name("master/state"), topic_name("slave/state")
+_MASTER, _SLAVE = msgspec.msgpack.Decoder(MasterState), msgspec.msgpack.Decoder(SlaveState)
 
 
 def flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -61,9 +65,11 @@ def write_experiment_record(result: Result | CaseResult, path: str | Path) -> Pa
     sc, s = result.scenario, result.series
     # Written in one go into a temporary folder: no periodic flush needed, big chunks compress best.
     with RecordWriter(path, chunk_size=1024 * 1024, flush_interval=None, compression=CompressionType.ZSTD) as w:
+        kept = getattr(result, "messages", None)
         w.metadata("teleop", record_info("experiment", dt=sc.dt, steps=len(s.get("t", ())),
-                                         note="messages rebuilt from the run's series: seq = tick, "
-                                              "t_send = simulated time, echo_* not kept"))
+                                         note="every message of the run: seq = tick, t_send = simulated time"
+                                         if kept is not None else "messages rebuilt from the run's series: "
+                                         "seq = tick, t_send = simulated time, echo_* not kept"))
         scenario_metadata(w, sc)
         w.metadata("versions", versions())
         w.metadata("hosts", hosts("experiment"))
@@ -74,6 +80,13 @@ def write_experiment_record(result: Result | CaseResult, path: str | Path) -> Pa
         if not s:
             return Path(path)
         t = s["t"].tolist()
+        if kept is not None:
+            for k, ((mb, sb), tk) in enumerate(zip(kept, t, strict=True)):
+                ns = round(tk * 1e9)
+                mm, ss = _MASTER.decode(mb), _SLAVE.decode(sb)
+                w.write(MASTER_TOPIC, struct_to_json(mm), log_time_ns=ns, publish_time_ns=ns, sequence=k)
+                w.write(SLAVE_TOPIC, struct_to_json(ss), log_time_ns=ns, publish_time_ns=ns, sequence=k)
+            return Path(path)
         mcols = {f: s[name].tolist() for name, f in MASTER_FIELDS.items()}
         scols = {f: s[name].tolist() for name, f in SLAVE_FIELDS.items()}
         scols |= {f: s[name].tolist() for name, f in SLAVE_FLAGS.items()}

@@ -138,11 +138,11 @@ def write_report(path: str | Path, out: str | Path) -> list[Path]:
 
     Each file is complete or absent: written into a temporary folder, then moved.
     """
-    from shared.experiment import _jsonable  # the experiment's own rounding, so files compare equal
+    from shared.experiment import jsonable  # the experiment's own rounding, so files compare equal
 
     m, series, fig = report(path)
     with atomic_files(out) as (tmp, written):
-        (tmp / "metrics.json").write_text(json.dumps(_jsonable(m), indent=2) + "\n")
+        (tmp / "metrics.json").write_text(json.dumps(jsonable(m), indent=2) + "\n")
         np.savez_compressed(tmp / "timeseries.npz", **series)
         drawn = figures.paper_figures(series, title=fig["title"], delay_s=fig["delay_s"], dt=fig["dt"], out=tmp)
         (tmp / "figures.json").write_text(json.dumps(drawn, indent=2) + "\n")

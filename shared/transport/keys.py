@@ -96,6 +96,14 @@ class Keys:
         """Commands to a player (JSON put: ``play``, ``seek``, ``speed``)."""
         return self._k("replay/control")
 
+    def step(self, site: str) -> str:
+        """Lockstep clock: the proxy's ``Step`` messages to ``site`` (``master`` or ``slave``)."""
+        return self._k(f"clock/{_chunk(site)}")
+
+    def last_step(self, site: str) -> str:
+        """Lockstep clock: queryable of the last step ``site`` has done (a restarted proxy asks)."""
+        return self._k(f"clock/{_chunk(site)}/last")
+
     def alive(self, service: str) -> str:
         """Liveliness token key of ``service``."""
         return self._k(f"alive/{_chunk(service)}")

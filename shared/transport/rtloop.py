@@ -37,6 +37,14 @@ def percentiles(values: Sequence[float], qs: Sequence[float]) -> list[float]:
     return out
 
 
+def ms_summary(values: Sequence[float]) -> dict[str, float | None]:
+    """p50, p99 and max of ``values`` (seconds) in ms, rounded to 0.1 µs; None for each if empty."""
+    if not values:
+        return {"p50": None, "p99": None, "max": None}
+    p50, p99, pmax = percentiles(values, [50, 99, 100])
+    return {"p50": round(p50 * 1e3, 4), "p99": round(p99 * 1e3, 4), "max": round(pmax * 1e3, 4)}
+
+
 class LoopStats(msgspec.Struct, kw_only=True):
     """One window of loop statistics (published as JSON on ``<prefix>/<service>/stats``).
 
@@ -69,6 +77,66 @@ class LoopStats(msgspec.Struct, kw_only=True):
     total_overruns: int
 
 
+class StatsWindow:
+    """Per-second statistics of a stepping loop: the ``LoopStats`` windows of a service.
+
+    :class:`RtLoop` feeds it every tick; the lockstep clock feeds it every step (no deadlines
+    there, so no lateness and no overruns).
+    """
+
+    def __init__(self, period: float, service: str, window: float = 1.0) -> None:
+        self.period, self.service, self.window = period, service, window
+        self.total_ticks = 0
+        self.total_overruns = 0
+        self.history: list[LoopStats] = []  # every window, for a summary at exit
+        self._last_start = math.nan
+        self.reset(time.monotonic())
+
+    def reset(self, now: float) -> None:
+        self._w_start = now
+        self._periods: list[float] = []
+        self._late: list[float] = []
+        self._work: list[float] = []
+        self._w_overruns = 0
+
+    def add(self, start: float, end: float, late: float = 0.0, overrun: bool = False) -> LoopStats | None:
+        """Count one tick that ran from ``start`` to ``end`` (monotonic); returns a window it closed."""
+        if self._last_start == self._last_start:  # not NaN: a period to measure
+            self._periods.append(start - self._last_start)
+        self._last_start = start
+        self._late.append(max(late, 0.0))
+        self._work.append(end - start)
+        self.total_ticks += 1
+        if overrun:
+            self.total_overruns += 1
+            self._w_overruns += 1
+        return self.close(end) if end - self._w_start >= self.window else None
+
+    def close(self, now: float) -> LoopStats:
+        p50, p90, p99, pmax = (v * 1e3 for v in percentiles(self._periods, [50, 90, 99, 100]))
+        ticks = len(self._work)
+        stats = LoopStats(
+            service=self.service,
+            t=time.time(),
+            window_s=round(now - self._w_start, 6),
+            period_ms=self.period * 1e3,
+            ticks=ticks,
+            overruns=self._w_overruns,
+            overrun_rate=self._w_overruns / ticks if ticks else 0.0,
+            p50_ms=p50,
+            p90_ms=p90,
+            p99_ms=p99,
+            max_ms=pmax,
+            late_p99_ms=percentiles(self._late, [99])[0] * 1e3,
+            work_p99_ms=percentiles(self._work, [99])[0] * 1e3,
+            total_ticks=self.total_ticks,
+            total_overruns=self.total_overruns,
+        )
+        self.history.append(stats)
+        self.reset(now)
+        return stats
+
+
 class RtLoop:
     """Run ``tick(k, t)`` every ``period`` seconds until ``stop`` is set.
 
@@ -93,18 +161,19 @@ class RtLoop:
         self.period = period
         self.service = service
         self.late_tolerance = period / 2 if late_tolerance is None else late_tolerance
-        self.window = window
-        self.total_ticks = 0
-        self.total_overruns = 0
-        self.history: list[LoopStats] = []  # every window, for a summary at exit
-        self._reset_window(time.monotonic())
+        self.stats = StatsWindow(period, service, window)
 
-    def _reset_window(self, now: float) -> None:
-        self._w_start = now
-        self._periods: list[float] = []
-        self._late: list[float] = []
-        self._work: list[float] = []
-        self._w_overruns = 0
+    @property
+    def total_ticks(self) -> int:
+        return self.stats.total_ticks
+
+    @property
+    def total_overruns(self) -> int:
+        return self.stats.total_overruns
+
+    @property
+    def history(self) -> list[LoopStats]:
+        return self.stats.history
 
     def run(
         self,
@@ -113,9 +182,8 @@ class RtLoop:
         on_stats: Callable[[LoopStats], object] | None = None,
     ) -> None:
         """Loop on the calling thread. ``tick`` gets the tick index and its start time (monotonic)."""
-        clock, sleep, period = time.monotonic, time.sleep, self.period
+        clock, sleep, period, window = time.monotonic, time.sleep, self.period, self.stats
         deadline = clock()
-        last_start = math.nan
         k = 0
         while not stop.is_set():
             remaining = deadline - clock()
@@ -123,45 +191,12 @@ class RtLoop:
                 sleep(remaining)
             start = clock()
             late = start - deadline
-            if late > self.late_tolerance:
-                self.total_overruns += 1
-                self._w_overruns += 1
+            overrun = late > self.late_tolerance
+            if overrun:
                 deadline = start  # re-anchor: skip the missed deadlines, no catch-up burst
-            if k:
-                self._periods.append(start - last_start)
-            self._late.append(max(late, 0.0))
             tick(k, start)
-            end = clock()
-            self._work.append(end - start)
-            last_start = start
             k += 1
-            self.total_ticks += 1
             deadline += period
-            if end - self._w_start >= self.window:
-                stats = self._close_window(end)
-                if on_stats is not None:
-                    on_stats(stats)
-
-    def _close_window(self, now: float) -> LoopStats:
-        p50, p90, p99, pmax = (v * 1e3 for v in percentiles(self._periods, [50, 90, 99, 100]))
-        ticks = len(self._work)
-        stats = LoopStats(
-            service=self.service,
-            t=time.time(),
-            window_s=round(now - self._w_start, 6),
-            period_ms=self.period * 1e3,
-            ticks=ticks,
-            overruns=self._w_overruns,
-            overrun_rate=self._w_overruns / ticks if ticks else 0.0,
-            p50_ms=p50,
-            p90_ms=p90,
-            p99_ms=p99,
-            max_ms=pmax,
-            late_p99_ms=percentiles(self._late, [99])[0] * 1e3,
-            work_p99_ms=percentiles(self._work, [99])[0] * 1e3,
-            total_ticks=self.total_ticks,
-            total_overruns=self.total_overruns,
-        )
-        self.history.append(stats)
-        self._reset_window(now)
-        return stats
+            closed = window.add(start, clock(), late, overrun)
+            if closed is not None and on_stats is not None:
+                on_stats(closed)

@@ -14,17 +14,18 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import msgspec
 import zenoh
 
-from shared.experiment import add_override_flags, overrides_from
 from shared.scenario import Scenario, ScenarioError, load
-from shared.transport.codec import DecodeError, DropCounter
+from shared.scenario_flags import add_override_flags, overrides_from
+from shared.transport.codec import DecodeError, DropCounter, encode
 from shared.transport.keys import Keys
-from shared.transport.publish import PayloadQueue
-from shared.transport.rtloop import LoopStats, RtLoop
+from shared.transport.lockstep import SiteClock, add_clock_argument, clock_from
+from shared.transport.publish import PayloadQueue, declare_control_publisher
+from shared.transport.rtloop import LoopStats, RtLoop, StatsWindow
 from shared.transport.zenoh_cli import add_zenoh_arguments, config_from_args, keys_from_args
 
 log = logging.getLogger("teleop")
@@ -102,27 +103,43 @@ def drain(ctx: ServiceContext, queue: PayloadQueue, what: str) -> list[tuple[flo
     return queue.drain()
 
 
-def feed(ctx: ServiceContext, queue: PayloadQueue, decode: Callable[[bytes], Any],
+def feed(ctx: ServiceContext, inputs: list[tuple[float, bytes]], decode: Callable[[bytes], Any],
          accept: Callable[[float, Any], bool], what: str) -> None:
-    """Decode every queued payload and hand it to ``accept(local_arrival_time, msg)``.
+    """Decode every ``(site_arrival_time, payload)`` and hand it to ``accept(arrival_time, msg)``.
 
     What does not decode is dropped and counted by reason; what ``accept`` refuses (stale or
     repeated) is counted as ``<what>_stale``; the rest as ``<what>_accepted``.
     """
     counters = ctx.counters
-    for arrived, payload in drain(ctx, queue, what):
+    for arrived, payload in inputs:
         try:
             msg = decode(payload)
         except DecodeError as exc:
             ctx.drops.drop(exc.kind, f"{what}: {exc}")
             continue
-        key = f"{what}_accepted" if accept(ctx.local_time(arrived), msg) else f"{what}_stale"
+        key = f"{what}_accepted" if accept(arrived, msg) else f"{what}_stale"
         counters[key] = counters.get(key, 0) + 1
+
+
+class SiteAdapter(Protocol):
+    """What a site service supplies: its keys and one step of its site.
+
+    ``step(t, inputs, seq)`` applies what arrived (settings, commands: the adapter's own queues;
+    ``inputs``: the other site's delayed states as ``(site arrival time, payload)``), steps the site
+    at site time ``t`` and returns its message. ``seq`` (lockstep) numbers that message; ``None``
+    (real time) lets the site number on from its first :func:`first_seq`.
+    """
+
+    input_key: str
+    output_key: str
+
+    def step(self, t: float, inputs: list[tuple[float, bytes]], seq: int | None) -> msgspec.Struct: ...
 
 
 def service_parser(name: str, description: str) -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog=f"teleop {name}", description=description)
     add_override_flags(ap, scenario_required=False)
+    add_clock_argument(ap)
     add_zenoh_arguments(ap, default_mode="peer")
     ap.add_argument("--log-level", default="INFO", help="logging level (default: %(default)s)")
     return ap
@@ -133,22 +150,21 @@ def install_stop_handlers(stop: threading.Event) -> None:
         signal.signal(sig, lambda *_: stop.set())
 
 
-def run_service(
-    name: str,
-    args: argparse.Namespace,
-    setup: Callable[[ServiceContext], Callable[[float], None]],
-) -> int:
-    """Open the session, let ``setup`` declare its keys and return its tick, run it at ``dt``.
+def run_service(name: str, args: argparse.Namespace, setup: Callable[[ServiceContext], SiteAdapter]) -> int:
+    """Open the session, let ``setup`` build the site's adapter, and step it on the chosen clock.
 
-    ``tick(t)`` is called on the loop thread with the local time in seconds, once per period of
-    site time (:class:`SimClock`: after a late wake-up, once per missed period too). Stats (loop periods,
-    drops, the service's counters and ``info``) go out once a second on ``<prefix>/<name>/stats`` as JSON.
+    Real time: once per period of site time (:class:`SimClock`: after a late wake-up, once per
+    missed period too), with the inputs that arrived since. Lockstep: once per step the proxy
+    announces, with the inputs it hands over (:class:`shared.transport.lockstep.SiteClock`). Stats
+    (loop periods, drops, the service's counters and ``info``) go out once a second on
+    ``<prefix>/<name>/stats`` as JSON.
     """
     logging.basicConfig(level=args.log_level.upper(), format=f"[{name}] %(levelname)s %(message)s",
                         stream=sys.stderr)
     try:
         scenario = load(args.scenario, overrides_from(args))
         conf = config_from_args(args)
+        clock_kind = clock_from(args)
     except (ScenarioError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -157,36 +173,92 @@ def run_service(
     keys = keys_from_args(args)
     with zenoh.open(conf) as session:
         ctx = ServiceContext(name, args, scenario, session, keys, DropCounter(name))
+        ctx.info["clock"] = clock_kind
         try:
-            tick = setup(ctx)
+            adapter = setup(ctx)
         except ScenarioError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
-        token = session.liveliness().declare_token(keys.alive(name))
+        pub = declare_control_publisher(session, adapter.output_key)
         stats_pub = session.declare_publisher(keys.stats(name), encoding=zenoh.Encoding.APPLICATION_JSON)
-        encode = msgspec.json.Encoder().encode
+        encode_json = msgspec.json.Encoder().encode
+        window = StatsWindow(scenario.dt, name)
 
-        clock = SimClock(scenario.dt)
-
-        def on_stats(stats: LoopStats) -> None:
+        def publish_stats(stats: LoopStats) -> None:
             ctx.drops.flush()
-            ctx.counters.update(catch_up_steps=clock.extra_steps, stalls=clock.stalls)  # once a second, not per tick
-            stats_pub.put(encode({"loop": stats, "drops": ctx.drops.totals, "counters": ctx.counters,
-                                 "info": ctx.info}))
+            stats_pub.put(encode_json({"loop": stats, "drops": ctx.drops.totals, "counters": ctx.counters,
+                                       "info": ctx.info}))
 
-        log.info("%s running: scenario %s, keys under %s/, %.0f Hz", name, scenario.name, keys.prefix,
-                 1.0 / scenario.dt)
-        loop = RtLoop(scenario.dt, service=name)
-
-        def on_tick(_k: int, start: float) -> None:
-            for t in clock.steps(ctx.local_time(start)):
-                tick(t)
-
-        loop.run(on_tick, stop, on_stats)
-        token.undeclare()
-        ctx.drops.flush(force=True)
-        last = loop.history[-1] if loop.history else None
+        log.info("%s running: scenario %s, keys under %s/, %.0f Hz, %s clock", name, scenario.name, keys.prefix,
+                 1.0 / scenario.dt, clock_kind)
+        try:
+            if clock_kind == "lockstep":
+                rc = _run_lockstep(ctx, adapter, pub, window, publish_stats, stop)
+            else:
+                rc = _run_realtime(ctx, adapter, pub, window, publish_stats, stop)
+        finally:
+            ctx.drops.flush(force=True)
+        last = window.history[-1] if window.history else None
         if last is not None:
             log.info("%s stopped after %d ticks, %d overruns; last window p50 %.3f ms p99 %.3f ms", name,
-                     loop.total_ticks, loop.total_overruns, last.p50_ms, last.p99_ms)
+                     window.total_ticks, window.total_overruns, last.p50_ms, last.p99_ms)
+    return rc
+
+
+def _run_realtime(ctx: ServiceContext, adapter: SiteAdapter, pub: zenoh.Publisher, window: StatsWindow,
+                  publish_stats: Callable[[LoopStats], None], stop: threading.Event) -> int:
+    inputs = PayloadQueue(ctx.session, adapter.input_key, clock=time.monotonic)
+    token = ctx.session.liveliness().declare_token(ctx.keys.alive(ctx.name))
+    clock = SimClock(ctx.scenario.dt)
+    what = adapter.input_key.rsplit("/", 2)[-2]  # "master" or "slave": whose states arrive
+
+    def on_stats(stats: LoopStats) -> None:
+        ctx.counters.update(catch_up_steps=clock.extra_steps, stalls=clock.stalls)  # once a second, not per tick
+        publish_stats(stats)
+
+    def on_tick(_k: int, start: float) -> None:
+        for t in clock.steps(ctx.local_time(start)):
+            arrived = [(ctx.local_time(a), p) for a, p in drain(ctx, inputs, what)]
+            out = adapter.step(t, arrived, None)
+            out.t_send = time.time()  # the transport stamps its own clock; the site's t is local
+            pub.put(encode(out))
+
+    loop = RtLoop(ctx.scenario.dt, service=ctx.name)
+    loop.stats = window
+    loop.run(on_tick, stop, on_stats)
+    token.undeclare()
+    return 0
+
+
+def _run_lockstep(ctx: ServiceContext, adapter: SiteAdapter, pub: zenoh.Publisher, window: StatsWindow,
+                  publish_stats: Callable[[LoopStats], None], stop: threading.Event) -> int:
+    site = SiteClock(ctx.session, ctx.keys.step(ctx.name), ctx.keys.last_step(ctx.name), ctx.scenario.dt, ctx.name)
+    # Declared after the step subscriber and the queryable: a proxy that sees the token can reach both.
+    token = ctx.session.liveliness().declare_token(ctx.keys.alive(ctx.name))
+    counters, clock = ctx.counters, time.monotonic
+
+    def step(t: float, k: int, inputs: list[bytes]) -> bytes:
+        start = clock()
+        out = encode(adapter.step(t, [(t, p) for p in inputs], k))  # t_send stays the step's time
+        if (closed := window.add(start, clock())) is not None:
+            idle()
+            publish_stats(closed)
+        return out
+
+    def idle() -> None:
+        counters.update(steps=site.last_k + 1, step_repeats=site.repeats, step_stale=site.stale,
+                        step_undecodable=site.undecodable)
+
+    def on_idle() -> None:
+        idle()
+        publish_stats(window.close(clock()))
+
+    try:
+        site.run(step, pub.put, stop, on_idle)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        token.undeclare()
+        site.close()
     return 0

@@ -1,0 +1,210 @@
+"""The proxy as the owner of the lockstep clock (``teleop netem --clock lockstep``).
+
+The protocol is :mod:`shared.transport.lockstep`'s. Per step ``k`` at ``t = k * dt``: what the
+slave→master line releases at ``t`` goes to the master with the step; the master's state of ``k``
+enters the master→slave line at ``t``; what that line releases at ``t`` goes to the slave with the
+step; the slave's state of ``k`` enters the slave→master line at ``t``. This is the in-process
+loop's order (:meth:`shared.teleop.Teleop.step`) with the same :class:`DelayLine` and the same
+seeded draws, so both compute the same run. While the delay is positive nothing sent at ``k`` is
+due at ``k``, and both sites get their step at once.
+
+Released payloads are also published on the link keys, as in real time, for whoever watches them
+(the web page, ``teleop record``); the sites themselves take their inputs from the step only.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import asdict
+
+import zenoh
+
+from shared.blocks.channel import ChannelParams, DelayLine
+from shared.transport.codec import DecodeError, peek_header
+from shared.transport.keys import Keys
+from shared.transport.lockstep import RESEND_S, TIMEOUT_S, Inbox, Step, encode_step, step_publisher
+from shared.transport.publish import declare_control_publisher
+from shared.transport.rtloop import ms_summary
+
+log = logging.getLogger("teleop.netem")
+SITES = ("master", "slave")
+
+
+
+class LockstepDirection:
+    """One direction's delay line on simulated time; settings change between steps only."""
+
+    def __init__(self, session: zenoh.Session, dst: str, params: ChannelParams) -> None:
+        self.line: DelayLine[bytes] = DelayLine(params)
+        self._pending: ChannelParams | None = None
+        self._lock = threading.Lock()  # pending settings and the stats samples (the stats thread reads)
+        self._holds: list[float] = []
+        self._pub = declare_control_publisher(session, dst, block=True)
+
+    def configure(self, params: ChannelParams) -> None:
+        with self._lock:
+            self._pending = params  # applied at the next step: a step sees one set of settings
+
+    def begin_step(self) -> None:
+        with self._lock:
+            if self._pending is not None:
+                self.line.configure(**asdict(self._pending))
+                self._pending = None
+
+    def push(self, t: float, payload: bytes) -> None:
+        self.line.push(t, payload)
+
+    def release(self, t: float) -> list[bytes]:
+        """Pop what is due at ``t``, publish it on the link key (for observers) and return it."""
+        due = self.line.pop(t)
+        for _, payload in due:
+            self._pub.put(payload)
+        with self._lock:
+            self._holds += [t - pushed for pushed, _ in due]
+        return [payload for _, payload in due]
+
+    def stats(self) -> dict:
+        """As the real-time proxy's, with holds and ages in simulated time (they are the same)."""
+        with self._lock:
+            holds, self._holds = self._holds, []
+            c = self.line.counts
+            counts = {"received": c.received, "released": c.released, "dropped": c.dropped, "held": c.held}
+        return {**counts, "undecodable": 0, "window_released": len(holds), "hold_ms": ms_summary(holds),
+                "age_ms": ms_summary(holds), "wake_late_ms": ms_summary([]), "release_ms": ms_summary([])}
+
+    def stop(self) -> None:
+        pass
+
+
+class ProxyClock:
+    """Steps the run: announces each step, hands over what the lines release, waits for the states.
+
+    Args:
+        session: The proxy's session.
+        keys: The deployment's keys.
+        down, up: The master→slave and slave→master directions.
+        dt: The step's period (the scenarios' ``dt``; a site with another refuses to run).
+        steps: Stop stepping after this many (None: until stopped); the proxy stays up.
+        timeout_s: Wall-clock seconds without a state before it says whom it waits for.
+    """
+
+    def __init__(self, session: zenoh.Session, keys: Keys, down: LockstepDirection, up: LockstepDirection,
+                 dt: float, steps: int | None = None, timeout_s: float = TIMEOUT_S) -> None:
+        self.session, self.keys, self.down, self.up = session, keys, down, up
+        self.dt, self.steps, self.timeout_s = dt, steps, timeout_s
+        self.k = 0  # the step under way (or the next one)
+        self.waiting_for: str | None = None
+        self.resends = 0
+        self.repeats = 0  # a site's answer to a repeated step: not forwarded again
+        self.other = 0  # forwarded payloads that were not the awaited state (another seq, another sender)
+        self.undecodable = 0
+        self._last: dict[str, bytes | None] = dict.fromkeys(SITES)
+        self.done = threading.Event()
+        self._inbox = {"master": Inbox(session, keys.master_state), "slave": Inbox(session, keys.slave_state)}
+        self._pub = {s: step_publisher(session, keys.step(s)) for s in SITES}
+
+    def status(self) -> dict:
+        return {"kind": "lockstep", "dt": self.dt, "step": self.k, "steps": self.steps,
+                "waiting_for": self.waiting_for, "resends": self.resends, "repeats": self.repeats, "other": self.other,
+                "undecodable": self.undecodable, "done": self.done.is_set()}
+
+    def run(self, stop: threading.Event) -> None:
+        if not self._wait_alive(stop):
+            return
+        self.k = k = self._first_step()
+        log.info("lockstep: stepping from step %d at dt = %g s%s", k, self.dt,
+                 f" to step {self.steps}" if self.steps is not None else "")
+        while not stop.is_set() and (self.steps is None or k < self.steps):
+            t = k * self.dt
+            self.down.begin_step()
+            self.up.begin_step()
+            m_step = self._send("master", k, self.up.release(t))
+            # A positive delay: nothing the master sends at k is due at k, so the slave need not wait.
+            parallel = self.down.line.params.delay > 0.0
+            s_step = self._send("slave", k, self.down.release(t)) if parallel else None
+            if (m := self._await("master", k, m_step, stop)) is None:
+                return
+            for payload in m:
+                self.down.push(t, payload)
+            if s_step is None:
+                s_step = self._send("slave", k, self.down.release(t))
+            if (s := self._await("slave", k, s_step, stop)) is None:
+                return
+            for payload in s:
+                self.up.push(t, payload)
+            self.k = k = k + 1
+        if not stop.is_set():
+            self.done.set()
+            log.info("lockstep: %d steps done (%.3f s simulated)", k, k * self.dt)
+
+    def _send(self, site: str, k: int, inputs: list[bytes]) -> bytes:
+        payload = encode_step(Step(k, self.dt, inputs))
+        self._pub[site].put(payload)
+        return payload
+
+    def _await(self, site: str, k: int, step: bytes, stop: threading.Event) -> list[bytes] | None:
+        """What entered ``site``'s state key up to its state ``seq = k``, in arrival order; None if stopped.
+
+        The step is sent again while that state does not come. Anything else published there (a
+        scripted or rogue sender, garbage) is forwarded with it, as the real-time proxy forwards
+        everything; only a repeat of the site's last state (its answer to a repeated step) is not.
+        """
+        self.waiting_for = site
+        taken: list[bytes] = []
+        inbox, start = self._inbox[site], time.monotonic()
+        last_send = warned = start
+        while not stop.is_set():
+            payload = inbox.get(0.1)
+            now = time.monotonic()
+            if payload is None:
+                if now - last_send >= RESEND_S:
+                    self._pub[site].put(step)
+                    self.resends += 1
+                    last_send = now
+                if now - warned >= self.timeout_s:
+                    log.warning("lockstep: step %d has waited %.0f s for the %s's state (alive: %s)", k,
+                                now - start, site, ", ".join(sorted(self._alive())) or "none")
+                    warned = now
+                continue
+            if payload == self._last[site]:
+                self.repeats += 1
+                continue
+            taken.append(payload)
+            try:
+                seq = peek_header(payload).seq
+            except DecodeError:
+                self.undecodable += 1
+                continue
+            if seq == k:
+                self.waiting_for, self._last[site] = None, payload
+                return taken
+            self.other += 1
+        return None
+
+    def _alive(self) -> set[str]:
+        replies = self.session.liveliness().get(self.keys.all_alive, timeout=1.0)
+        return {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None}
+
+    def _wait_alive(self, stop: threading.Event) -> bool:
+        """Until both sites have declared their tokens (then their step subscribers exist)."""
+        start = warned = time.monotonic()
+        while not stop.is_set():
+            missing = set(SITES) - self._alive()
+            if not missing:
+                return True
+            if time.monotonic() - warned >= self.timeout_s:
+                log.warning("lockstep: waited %.0f s for %s", time.monotonic() - start, ", ".join(sorted(missing)))
+                warned = time.monotonic()
+            stop.wait(0.05)
+        return False
+
+    def _first_step(self) -> int:
+        """0 for a new run; after the sites' last step for a restarted proxy."""
+        last = -1
+        for site in SITES:
+            for r in self.session.get(self.keys.last_step(site), timeout=2.0):
+                if r.ok is not None:
+                    last = max(last, int(r.ok.payload.to_string()))
+        return last + 1

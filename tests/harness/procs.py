@@ -1,0 +1,46 @@
+"""Starting ``teleop`` programs as real processes, each in its own process group, and ending them."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def start(log_dir: Path, name: str, *args: str, command: str | None = None,
+          env: dict[str, str] | None = None) -> subprocess.Popen:
+    """``teleop <command or name> args...``, its output appended to ``log_dir/<name>.log``."""
+    with open(log_dir / f"{name}.log", "ab") as log:
+        return subprocess.Popen([sys.executable, "-m", "shared.cli", command or name, *args], cwd=ROOT,
+                                stdout=log, stderr=log, start_new_session=True,
+                                env=None if env is None else {**os.environ, **env})
+
+
+def log_lines(log_dir: Path, name: str) -> list[str]:
+    path = log_dir / f"{name}.log"
+    return path.read_text(errors="replace").splitlines() if path.exists() else []
+
+
+def kill(proc: subprocess.Popen, sig: int = signal.SIGKILL) -> None:
+    """Send ``sig`` to the process group of ``proc`` (if it still runs) and reap it."""
+    if proc.poll() is None:
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            pass
+    proc.wait()
+
+
+def stop(proc: subprocess.Popen, timeout: float = 10.0) -> int:
+    """SIGTERM, then SIGKILL after ``timeout`` s; returns the exit status."""
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            kill(proc)
+    return proc.returncode

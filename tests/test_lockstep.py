@@ -1,0 +1,59 @@
+"""Lockstep: the separate services, through a real router and the proxy, compute bit for bit what
+the in-process loop computes, for every built-in scenario and control law, also with jitter and
+loss. Nothing here depends on how fast the host is: every participant waits for the step."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import pytest
+
+from shared.scenario import builtin_names, load
+from shared.teleop import CONTROLLERS
+from tests.harness import lockstep
+from tests.harness.lockstep import Case
+from tests.harness.router import running_router
+
+DURATION = 0.4  # s: past the start-up hold and a 50 ms delay; every law has acted
+JITTER_LOSS = (("channel.jitter", 0.02), ("channel.loss", 0.05))
+
+
+def _cases() -> list[Case]:
+    out = []
+    for name in builtin_names():
+        # The scenario's delay, capped so that the short run sees the slave follow; paper-1dof keeps
+        # T = 0, which steps the sites one after the other within a step.
+        delay = min(load(name).channel.delay, 0.05)
+        base = (("duration", DURATION), ("channel.delay", delay))
+        for c in CONTROLLERS:
+            out += [Case(name, c, base), Case(name, c, base + JITTER_LOSS)]
+    return out
+
+
+CASES = _cases()
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[Case, lockstep.Run]]:
+    log_dir = tmp_path_factory.mktemp("lockstep")
+    with running_router(log_dir) as (endpoint, _, session):
+        yield lockstep.run_cases(session, endpoint, CASES, log_dir)
+
+
+def test_the_matrix_covers_every_scenario_and_controller() -> None:
+    assert {(c.scenario, c.controller) for c in CASES} == {(n, c) for n in builtin_names() for c in CONTROLLERS}
+    assert any(c.load().channel.delay == 0 for c in CASES) and any(c.load().channel.loss > 0 for c in CASES)
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
+def test_distributed_lockstep_equals_in_process(runs: dict[Case, lockstep.Run], case: Case) -> None:
+    run = runs[case]
+    assert not run.error, run.error
+    want_m, want_s = lockstep.in_process(case)
+    assert not run.master.conflicts and not run.slave.conflicts, "a repeated step was answered differently"
+    got_m, got_s = run.master.messages(), run.slave.messages()
+    assert len(got_m) == len(want_m) and len(got_s) == len(want_s)
+    # Bytes of the msgpack encoding: equal bytes are equal fields, bit for bit (floats as float64).
+    bad_m = [k for k, (a, b) in enumerate(zip(got_m, want_m, strict=True)) if a != b]
+    bad_s = [k for k, (a, b) in enumerate(zip(got_s, want_s, strict=True)) if a != b]
+    assert not bad_m and not bad_s, f"master differs at steps {bad_m[:5]}, slave at {bad_s[:5]}"
