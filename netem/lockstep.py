@@ -88,11 +88,15 @@ class ProxyClock:
         dt: The step's period (the scenarios' ``dt``; a site with another refuses to run).
         steps: Stop stepping after this many (None: until stopped); the proxy stays up.
         timeout_s: Wall-clock seconds without a state before it says whom it waits for.
+        wait_for: Other participants (liveliness names, e.g. ``record``, ``demo``) that must be up
+            before the first step, so that they miss none.
     """
 
     def __init__(self, session: zenoh.Session, keys: Keys, down: LockstepDirection, up: LockstepDirection,
-                 dt: float, steps: int | None = None, timeout_s: float = TIMEOUT_S) -> None:
+                 dt: float, steps: int | None = None, timeout_s: float = TIMEOUT_S,
+                 wait_for: tuple[str, ...] = ()) -> None:
         self.session, self.keys, self.down, self.up = session, keys, down, up
+        self.wait_for = set(SITES) | set(wait_for)
         self.dt, self.steps, self.timeout_s = dt, steps, timeout_s
         self.k = 0  # the step under way (or the next one)
         self.waiting_for: str | None = None
@@ -188,10 +192,10 @@ class ProxyClock:
         return {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None}
 
     def _wait_alive(self, stop: threading.Event) -> bool:
-        """Until both sites have declared their tokens (then their step subscribers exist)."""
+        """Until both sites (and ``wait_for``) have declared their tokens: then their subscribers exist."""
         start = warned = time.monotonic()
         while not stop.is_set():
-            missing = set(SITES) - self._alive()
+            missing = self.wait_for - self._alive()
             if not missing:
                 return True
             if time.monotonic() - warned >= self.timeout_s:

@@ -257,6 +257,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--dt", type=float, default=0.001, help="lockstep: the step's period in s (the scenario's dt)")
     parser.add_argument("--duration", type=float, default=None,
                         help="lockstep: stop stepping after this many simulated seconds (default: never)")
+    parser.add_argument("--wait-for", metavar="NAME", action="append", default=[],
+                        help="lockstep: also wait for this participant's liveliness token (e.g. record) before "
+                             "the first step (repeatable)")
     add_zenoh_arguments(parser)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s netem %(levelname)s %(message)s")
@@ -280,7 +283,7 @@ def main(argv: list[str] | None = None) -> int:
         if clock == "lockstep":
             steps = None if args.duration is None else int(round(args.duration / args.dt))
             netem.clock = ProxyClock(session, netem.keys, netem.dirs["master/state"], netem.dirs["slave/state"],
-                                     args.dt, steps)
+                                     args.dt, steps, wait_for=tuple(args.wait_for))
             threads = [threading.Thread(target=netem.clock.run, args=(stop,), name="lockstep clock")]
         else:
             threads = [threading.Thread(target=d.run, args=(stop,), name=f"release {name}")

@@ -201,8 +201,9 @@ def main(argv: list[str] | None = None) -> int:
             clock = ["--clock", "lockstep"]
             children.append(start("netem", [*conn, *clock, "--delay", repr(delay), "--jitter", repr(c.jitter),
                                              "--loss", repr(c.loss), "--seed", str(scenario.seed), "--dt",
-                                             repr(scenario.dt), *(["--duration", repr(args.duration)]
-                                                                  if args.duration else [])]))
+                                             repr(scenario.dt), "--wait-for", "demo",
+                                             *(["--wait-for", "record"] if args.record else []),
+                                             *(["--duration", repr(args.duration)] if args.duration else [])]))
         else:
             clock = []
             children.append(start("netem", [*conn, "--delay", str(delay)]))
@@ -273,9 +274,12 @@ def run_lockstep(args: argparse.Namespace, scenario: Scenario, session: zenoh.Se
 
     Returns 0 (duration done), 1 (a child died, or the services did not come up), None (stopped).
     """
-    keys, streams = Keys(), {"master": SeqStream(), "slave": SeqStream()}
+    keys, streams, stats = Keys(), {"master": SeqStream(), "slave": SeqStream()}, live.StatsRecorder()
     subs = [session.declare_subscriber(keys.master_state, streams["master"]),
-            session.declare_subscriber(keys.slave_state, streams["slave"])]
+            session.declare_subscriber(keys.slave_state, streams["slave"]),
+            session.declare_subscriber(keys.stats("netem"), stats)]
+    # After the subscribers: the proxy waits for this token, so the summary misses no step.
+    token = session.liveliness().declare_token(keys.alive("demo"))
     missing = wait_ready(session, keys, {"netem", "slave", "master"}, children, stop)
     if missing and not stop.is_set() and not dead(children):
         say("demo", f"not up after 90 s: {', '.join(sorted(missing))}")
@@ -283,17 +287,25 @@ def run_lockstep(args: argparse.Namespace, scenario: Scenario, session: zenoh.Se
     steps = int(round(scenario.duration / scenario.dt)) if args.duration else None
     say("demo", "all services up, lockstep clock" + (f", running {steps} steps ({args.duration:g} s simulated)"
                                                      if steps else ", Ctrl-C stops"))
-    t0, shown = time.monotonic(), 0.0
+    t0, shown, done_at = time.monotonic(), 0.0, 0.0
     while not stop.wait(0.05):
         if c := dead(children):
             say("demo", f"{c.name} exited unexpectedly (status {c.proc.returncode}): stopping all")
             return 1
         done = min(len(s) for s in streams.values())
+        proxy = stats.get("netem")[-1].get("clock", {}) if stats.get("netem") else {}
+        if proxy.get("done") and steps is not None and done < steps:
+            # Every state is published BLOCK in lockstep, so this is a fault, said rather than waited on.
+            done_at = done_at or time.monotonic()
+            if time.monotonic() - done_at > 10.0:
+                say("demo", f"the proxy stepped {proxy['step']} steps, but only {done} reached the demo: stopping")
+                return 1
         if time.monotonic() - shown >= 5.0:
             shown = time.monotonic()
             say("demo", f"step {done}" + (f" of {steps}" if steps else ""))
         if steps is not None and done >= steps:
             wall = time.monotonic() - t0
+            token.undeclare()
             for sub in subs:
                 sub.undeclare()
             # Imported here: only this summary needs the experiment's metrics (and their plotting imports).

@@ -63,6 +63,9 @@ def record_main(argv: list[str] | None = None) -> int:
         recording = LiveRecording(session, keys, args.out, source="teleop record", scenario=scenario,
                                   note=args.note, connect=args.connect or [], flush_interval=args.flush_interval)
         recording.start()
+        # After the subscriber: a lockstep proxy told to wait for the recorder (--wait-for record)
+        # starts stepping only once the record can miss nothing.
+        token = session.liveliness().declare_token(keys.alive("record"))
         logging.getLogger("teleop.record").info("recording %s/** into %s", keys.prefix, args.out)
         t_end = time.monotonic() + args.duration if args.duration else None
         while not stop.is_set():
@@ -70,6 +73,7 @@ def record_main(argv: list[str] | None = None) -> int:
             if left is not None and left <= 0:
                 break
             stop.wait(0.2 if left is None else min(0.2, left))
+        token.undeclare()
         recording.stop()
     print(f"wrote {args.out}: {recording.summary()}")
     return 0

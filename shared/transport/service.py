@@ -179,7 +179,9 @@ def run_service(name: str, args: argparse.Namespace, setup: Callable[[ServiceCon
         except ScenarioError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
-        pub = declare_control_publisher(session, adapter.output_key)
+        # Lockstep has no deadline to protect: a state blocks rather than drops, so that every observer
+        # (a recorder, the demo's summary) gets every step.
+        pub = declare_control_publisher(session, adapter.output_key, block=clock_kind == "lockstep")
         stats_pub = session.declare_publisher(keys.stats(name), encoding=zenoh.Encoding.APPLICATION_JSON)
         encode_json = msgspec.json.Encoder().encode
         window = StatsWindow(scenario.dt, name)
