@@ -1,11 +1,10 @@
-"""Faults with real processes on loopback: kill -9 of each service, crafted master messages (stale,
-duplicate, jump, far-off clock) and a bus flood of random payloads at every subscribed key.
+"""Faults with real processes on loopback: kill -9 of each service (on the lockstep clock, judged by
+exact counts and steps), a bus flood of random payloads at every subscribed key, and crafted master
+messages (stale, duplicate, jump, far-off clock) on the real-time clock.
 
-What does not depend on the clock (who is alive, what is counted, what the slave acted on, the torque
-limit) is always asserted. Rates and tracking are judged only when the services' own loop statistics
-say the machine kept time (``conditions`` of test_services: quiet / loaded / overloaded), since other
-developers' test runs share the 2 cores. Run with ``-s`` to see the measured figures; what they were
-on this machine is in docs/reliability.md.
+Only what holds on any host is asserted: who is alive, what is counted, what the slave acted on, the
+torque limit, and on the lockstep clock the step at which each rule acts. Rates and latencies are
+``bench/``'s.
 """
 
 from __future__ import annotations
@@ -14,20 +13,20 @@ import json
 import math
 import os
 import random
+import re
 import subprocess
 import sys
 import time
 from collections.abc import Iterator
-from pathlib import Path
 
 import msgspec
 import numpy as np
 import pytest
 
 from shared.analysis import live
-from shared.messages import MasterState, OperatorCommand
+from shared.messages import MasterState, OperatorCommand, SlaveState
 from shared.scenario import load
-from shared.teleop import SlaveSite
+from shared.teleop import MasterSite, SlaveSite
 from shared.transport.codec import (
     DecodeError,
     encode,
@@ -35,26 +34,30 @@ from shared.transport.codec import (
     operator_command_decoder,
     slave_state_decoder,
 )
-from tests.helpers_faults import FaultStack, Injection, ScriptedMaster, peak, peer_config
-from tests.test_services import SCENARIO, K, conditions, wait_for, windows_between
+from tests.harness.net import wait_for
+from tests.harness.procs import ROOT
+from tests.harness.scripted import Injection, ScriptedMaster
+from tests.harness.stack import DELAY, SCENARIO, K, Stack, peak
 
 SC = load(SCENARIO)
 TAU_MAX = float(max(SC.slave.torque_limit))
 V_MAX = float(max(SC.slave.velocity_limit))
 V_MARGIN = 1.25  # braking starts at v_max and is full at 1.1 v_max; the estimate it brakes on lags a little
+D = round(DELAY / SC.dt)  # the delay in steps
 
 
-def _level(s: FaultStack, t0: float, t1: float) -> tuple[str, str]:
-    return conditions([windows_between(s.stats, n, t0, t1) for n in ("master", "slave") if s.stats.get(n)])
+def _decoded(stream: object, cls: type) -> list:
+    dec = msgspec.msgpack.Decoder(cls)
+    return [dec.decode(p) for p in stream.messages()]  # type: ignore[attr-defined]
 
 
-# --- kill -9 of each service, in turn, on one running stack ---------------------------------------
+# --- kill -9 of each service, in turn, on one lockstep stack ---------------------------------------
 
 
 @pytest.fixture(scope="class")
-def full(tmp_path_factory: pytest.TempPathFactory) -> Iterator[FaultStack]:
-    """Router, netem (250 ms), slave, master and web, started once for the kill tests and the flood."""
-    s = FaultStack(tmp_path_factory.mktemp("faults"))
+def lockstep_stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+    """Router, netem (250 ms), slave, master and web on the lockstep clock, started once."""
+    s = Stack(tmp_path_factory.mktemp("faults"))
     try:
         s.boot(("netem", "slave", "master", "web"))
         yield s
@@ -62,14 +65,74 @@ def full(tmp_path_factory: pytest.TempPathFactory) -> Iterator[FaultStack]:
         s.close()
 
 
-# --- bus fuzz: random payloads at every subscribed key while the full stack runs -------------------
+def _steps(s: Stack) -> int:
+    return min(len(s.master_seq), len(s.slave_seq))
 
-ROOT = Path(__file__).resolve().parents[1]
+
+class TestKill9Lockstep:
+    """Kill -9 of each service in turn, then its restart, on one running lockstep stack.
+
+    The lockstep clock cannot step without both sites and the proxy: while one of them is dead the
+    run pauses (and says whom it waits for); the web UI and the router are not part of the clock.
+    A restarted service takes the run up where it stopped: every step is published once, in order.
+    """
+
+    @pytest.mark.parametrize("victim", ["master", "slave", "netem", "web", "router"])
+    def test_kill9_pauses_or_goes_on_and_the_restart_resumes(self, lockstep_stack: Stack, victim: str) -> None:
+        s = lockstep_stack
+        assert s.wait_steps(300), "the run is not stepping before the fault"
+        s.kill(victim)
+        before = _steps(s)
+        time.sleep(2.0)
+        paused = _steps(s) - before
+        # Steps each site had published: a restarted site's first is the one it was waiting on.
+        done = {"master": len(s.master_seq), "slave": len(s.slave_seq)}
+        if victim in ("master", "slave", "netem"):
+            # At most the step under way when it died completes (the other site's half of it).
+            assert paused <= 1, f"{paused} steps without the {victim}"
+        elif victim == "web":
+            assert paused > 50, f"the run stopped with the web UI ({paused} steps in 2 s)"
+        log_before = len(s.log_lines("netem"))
+        s.restart(victim)
+        assert s.wait_steps(600), f"the run did not resume after {victim} came back"
+        ms, ss = _decoded(s.master_seq, MasterState), _decoded(s.slave_seq, SlaveState)
+        series = live.slave_series([(0.0, p) for p in s.slave_seq.messages()])
+        assert np.isfinite(series["u_s"]).all() and peak(series, "u_s") <= TAU_MAX + 1e-9
+        assert not s.master_seq.conflicts and not s.slave_seq.conflicts, "a step was answered twice, differently"
+        if victim == "router":
+            return  # this test's own session lost the router too: what it missed meanwhile is its own gap
+        # Every step once, in order, through the kill and the restart.
+        assert [m.seq for m in ms] == list(range(len(ms))) and [x.seq for x in ss] == list(range(len(ss)))
+        if victim == "netem":
+            # The restarted proxy goes on after the sites' last step, its delay lines empty: no master
+            # message for T; the slave holds by its watchdog rule and takes the first one that comes.
+            line = next(x for x in s.log_lines("netem")[log_before:] if "stepping from step" in x)
+            k0 = int(re.search(r"stepping from step (\d+)", line).group(1))
+            assert k0 <= before + 1
+            echo = np.array([x.echo_seq for x in ss])
+            hold = np.array([x.hold for x in ss])
+            t = np.array([x.t_send for x in ss])
+            assert (echo[k0:k0 + D] == k0 - 1 - D).all() and echo[k0 + D] == k0
+            h = next(k for k in range(k0, k0 + D) if t[k] - t[k0 - 1] > SC.slave.watchdog_s)
+            assert not hold[k0:h].any() and hold[h:k0 + D].all() and not hold[k0 + D]
+        if victim == "slave":
+            # The restarted slave starts from the scenario's initial state at the step it was handed,
+            # with that step's inputs (the proxy hands them again): it takes the master's at once.
+            k = done["slave"]
+            assert ss[k].eval_q == SlaveSite(SC).x.q.tolist() and not ss[k].hold and ss[k].echo_seq == k - D
+        if victim == "master":
+            # The restarted master starts at rest at the step it was handed, with that step's inputs.
+            k = done["master"]
+            assert ms[k].q == MasterSite(SC).x.q.tolist() and ms[k].dq == [0.0] * len(ms[k].dq)
+            assert ms[k].echo_seq == k - D
+
+
+# --- bus fuzz: random payloads at every subscribed key while a real-time stack runs ---------------
+
 FUZZ_KEYS = (K.link_master_state, K.link_slave_state, K.master_state, K.slave_state, K.operator_command,
              K.slave_config, K.master_config, K.netem_config)
-FUZZ_S = 30.0
+FUZZ_S = 10.0
 FUZZ_HZ = 10_000.0
-AFTER_S = 6.0  # the control window after the flood (s)
 
 
 def _valid_somewhere(payload: bytes) -> bool:
@@ -124,11 +187,59 @@ def fuzz_payloads(n: int, seed: int = 8) -> list[bytes]:
     return out
 
 
-def _slave_q(s: FaultStack) -> np.ndarray:
-    return np.asarray(slave_state_decoder().decode(s.slave_stream.payloads[-1][1]).eval_q, float)
+def test_bus_fuzz_is_counted_and_never_acted_on(tmp_path_factory: pytest.TempPathFactory) -> None:
+    s = Stack(tmp_path_factory.mktemp("flood"), clock="realtime")
+    try:
+        s.boot()
+        payload_file = s.tmp / "fuzz.msgpack"
+        payload_file.write_bytes(msgspec.msgpack.encode(fuzz_payloads(4000)))
+        assert wait_for(lambda: s.stats.get("master") and s.stats.get("slave"), 10)
+        drops0 = {n: sum(s.stats.get(n)[-1]["drops"].values()) for n in ("master", "slave")}
+        # The flood comes from its own process at the lowest priority: an attacker on another host.
+        flood_run = subprocess.run(
+            [sys.executable, "-m", "tests.harness.bus_flood", s.endpoint, str(payload_file), str(FUZZ_HZ),
+             str(FUZZ_S), *FUZZ_KEYS], cwd=ROOT, capture_output=True, text=True, timeout=FUZZ_S + 60,
+            preexec_fn=lambda: os.nice(19))
+        assert flood_run.returncode == 0, flood_run.stderr[-2000:]
+        report = json.loads(flood_run.stdout.splitlines()[-1])
+        sent, t0 = report["sent"], report["t0"]
+        time.sleep(2.5)  # two more stats windows
+        drops = {n: sum(s.stats.get(n)[-1]["drops"].values()) - drops0[n] for n in ("master", "slave")}
+        expect = {"slave": sent[K.link_master_state] + sent[K.master_state] + sent[K.slave_config],
+                  "master": sent[K.link_slave_state] + sent[K.slave_state] + sent[K.operator_command]
+                  + sent[K.master_config]}
+        print(f"\nflood: {sum(sent.values())} payloads over {len(FUZZ_KEYS)} keys; drops counted {drops} "
+              f"of sent-to-them {expect}")
+        alive = s.alive_procs()
+        assert all(alive.values()), f"died under the flood: {alive}"
+        # Every bad payload that arrived was counted (the flood's DROP publishers may lose some on
+        # the way, never add any) and none was acted on; the torque stayed within its limit.
+        for n in ("master", "slave"):
+            assert 0 < drops[n] <= expect[n], f"{n}: {drops[n]} drops for {expect[n]} bad payloads"
+        series = s.slave_since(t0)
+        assert np.isfinite(series["u_s"]).all() and peak(series, "u_s") <= TAU_MAX + 1e-9
+        assert s.counter("slave", "configs") == 0 and s.counter("master", "commands") == 0, "fuzz was acted on"
+        assert s.wait_tracking(30), "the slave did not track again after the flood"
+    finally:
+        s.close()
 
 
-def _counter_settled(s: FaultStack, name: str, timeout: float = 10.0) -> int:
+# --- crafted master messages: no master and no proxy traffic, only the script reaches the slave ----
+
+
+@pytest.fixture(scope="class")
+def scripted(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+    """Router, netem (no delay) and slave on the real-time clock; the test plays the master."""
+    s = Stack(tmp_path_factory.mktemp("scripted"), clock="realtime", delay=0.0)
+    try:
+        s.boot(("netem", "slave"), track=False)
+        assert wait_for(lambda: s.stats.get("slave") and s.slave_stream.payloads, 20)
+        yield s
+    finally:
+        s.close()
+
+
+def _counter_settled(s: Stack, name: str, timeout: float = 10.0) -> int:
     """The slave's counter once two stats windows in a row agree (nothing more in flight)."""
     end, last = time.monotonic() + timeout, None
     while time.monotonic() < end:
@@ -140,192 +251,12 @@ def _counter_settled(s: FaultStack, name: str, timeout: float = 10.0) -> int:
     return last if last is not None else -1
 
 
-class TestFullStack:
-    """Kill -9 of each service in turn, then the bus flood, on one running stack (started once: it
-    takes up to a minute on a loaded machine)."""
-
-    # The web UI and the router are the ones whose loss must change nothing for the control loop; the
-    # master and the proxy are the ones whose loss stops the slave's commands. Router last: in peer mode
-    # the services keep their direct links, but a restart of the router is what newcomers need.
-    @pytest.mark.parametrize("victim", ["master", "netem", "web", "router"])
-    def test_kill9_service_slave_safe_and_resumes(self, full: FaultStack, victim: str) -> None:
-        s = full
-        if victim == "web" and not s.web_up:
-            pytest.skip(f"teleop web did not start: {s._lines('web')[-3:]}")
-        assert s.wait_tracking(60), "the stack is not tracking before the fault"
-        time.sleep(2.0)
-        t_kill = s.kill(victim)
-        pre = s.slave_since(t_kill - 2.0)
-        before = live.tracking({k: v[pre["t_send"] < t_kill] for k, v in pre.items() if np.ndim(v)}, settle_s=0.0)
-        time.sleep(3.0)  # 30 watchdog periods, and two stats windows after the kill
-        t_check = time.time()
-
-        # Nothing else crashed.
-        others = {n: up for n, up in s.alive_procs().items() if n != victim and (n != "web" or s.web_up)}
-        assert all(others.values()), f"died with {victim}: {others}"
-        # The others still publish: the slave its state, the master its state, netem the slave's stream.
-        rates = {n: s.publish_rate(n, t_kill + 0.5, t_check + 1.0) for n in ("slave", "master", "netem") if n != victim}
-        after = s.slave_since(t_kill + 1.0)
-        # Some samples, not a rate: on an overloaded machine this test process itself gets a few hundred a second.
-        assert after.get("t") is not None and after["t"].size > 20, "no slave stream after the kill"
-        level, why = _level(s, t_kill - 2.0, t_check)
-        commands_stop = victim in ("master", "netem")
-        hold_frac = float(after["hold"].mean())
-        print(f"\n{why}\nkill -9 {victim}: publish rates after (msg/s) "
-              f"{ {n: round(r) for n, r in rates.items()} }; slave in hold {hold_frac:.1%} of samples from 1 s after; "
-              f"peak |u| {peak(after, 'u_s'):.2f} N m, peak |dq| {peak(after, 'dq_s'):.3f} rad/s")
-        for n, r in rates.items():
-            # Growing counters whatever the load; near 1 kHz unless overloaded (netem: one stream may be idle).
-            assert r > 0, f"{n} stopped publishing"
-            if level != "overloaded":
-                assert r > (300 if level == "loaded" else 800), f"{n} at {r:.0f} msg/s"
-        assert peak(after, "u_s") <= TAU_MAX + 1e-9
-        if commands_stop:
-            # A second after the last message, the watchdog (100 ms) must hold, and hold still.
-            assert after["hold"].all(), "the slave is not holding while its commands are gone"
-            assert peak(after, "dq_s", after["t"] >= after["t"][0] + 0.5) < 0.5, "the hold lets the slave move"
-        elif level != "overloaded":
-            assert hold_frac < 0.05, "the slave lost its commands although master and netem run"
-
-        # Restart the victim: the run resumes on its own.
-        t_restart = time.time()
-        s.restart(victim)
-        if victim == "web":
-            assert s.web_up, f"web did not serve again: {s._lines('web')[-3:]}"
-        else:
-            s.wait_alive({victim})
-        assert s.wait_tracking(60), f"the slave did not track again after {victim} came back"
-        back = s.slave_since(t_restart)
-        t_resume = float(back["t_send"][~back["hold"]][0]) if (~back["hold"]).any() else math.nan
-        # Judged after the resume transient: the torque blends back over RESUME_S (0.5 s) from where
-        # the hold left the slave, which a restarted master (starting from rest) may be far from.
-        time.sleep(4.0)
-        t_from = t_resume if math.isfinite(t_resume) else t_restart
-        track = live.tracking(s.slave_since(t_from), settle_s=1.5)
-        # Judged by how the loops kept time while it was measured (the host drifts from the window
-        # before the kill): quiet 0.1 rad; loaded, a gross loss only: worse than 0.2 rad (the compose
-        # and netns bound) and than twice the error of the 2 s before the kill (seen loaded: 0.155
-        # after a netem restart; 0.22 after a web restart, which the slave never noticed).
-        resume_level, resume_why = _level(s, t_from, time.time())
-        resume_why += f"; max error in the 2 s before the kill {before['tracking_max_error']:.4f} rad"
-        print(f"restart {victim}: tracking again {t_resume - t_restart:.1f} s after the restart began "
-              f"(process start included); from 1.5 s to 4 s after: nrmse {track['tracking_nrmse']:.4f}, max error "
-              f"{track['tracking_max_error']:.4f} rad; meanwhile {resume_why}")
-        if victim == "router":
-            # Newcomers need the router: a fresh session through it sees the slave's stream again.
-            import zenoh
-
-            got: list[int] = []
-            with zenoh.open(peer_config(s.endpoint)) as fresh:
-                sub = fresh.declare_subscriber(K.slave_state, lambda _x: got.append(1))
-                assert wait_for(lambda: len(got) > 50, 30), "a new session through the restarted router sees nothing"
-                sub.undeclare()
-        if resume_level != "overloaded":
-            # Absolute error: a restarted master starts from rest, and a small q_ref inflates the NRMSE.
-            bound = 0.1 if resume_level == "quiet" else max(0.2, 2 * before["tracking_max_error"])
-            assert track["tracking_max_error"] < bound, resume_why
-
-    def test_bus_fuzz_services_stay_at_rate(self, full: FaultStack) -> None:
-        s = full
-        assert s.wait_tracking(60), "the stack is not tracking before the flood"
-        payload_file = s.tmp / "fuzz.msgpack"
-        payload_file.write_bytes(msgspec.msgpack.encode(fuzz_payloads(4000)))
-        drops0 = {n: sum(s.stats.get(n)[-1]["drops"].values()) for n in ("master", "slave")}
-        netem0 = s.stats.get("netem")[-1]
-        # The flood comes from its own process at the lowest priority: an attacker on another host
-        # (tests/bus_flood.py says why). Tried in a capped CPU cgroup of its own instead: with its fair
-        # share of the 2 cores (0.6 of one) the loops overran past "overloaded" on an idle machine, and
-        # nothing was judged; at nice 19 it reaches 10 kHz whenever the loops keep time.
-        flood_run = subprocess.run(
-            [sys.executable, "-m", "tests.bus_flood", s.endpoint, str(payload_file), str(FUZZ_HZ), str(FUZZ_S),
-             *FUZZ_KEYS], cwd=ROOT, capture_output=True, text=True, timeout=FUZZ_S + 60,
-            preexec_fn=lambda: os.nice(19))
-        assert flood_run.returncode == 0, flood_run.stderr[-2000:]
-        report = json.loads(flood_run.stdout.splitlines()[-1])
-        sent, t0, t1 = report["sent"], report["t0"], report["t1"]
-        # A window after the flood is the control for the host's own drift (other jobs on a shared
-        # machine come and go): a loss is the flood's only if worse than both before and after.
-        time.sleep(AFTER_S + 2.0)
-        total = sum(sent.values())
-        achieved = total / (t1 - t0)
-        drops = {n: sum(s.stats.get(n)[-1]["drops"].values()) - drops0[n] for n in ("master", "slave")}
-        expect = {"slave": sent[K.link_master_state] + sent[K.master_state] + sent[K.slave_config],
-                  "master": sent[K.link_slave_state] + sent[K.slave_state] + sent[K.operator_command]
-                  + sent[K.master_config]}
-        netem1 = s.stats.get("netem")[-1]
-        undecodable = {d: netem1[d]["undecodable"] - netem0[d]["undecodable"] for d in ("master/state", "slave/state")}
-        rates = {n: (s.publish_rate(n, t0 - 3.0, t0), s.publish_rate(n, t0 + 1.0, t1),
-                     s.publish_rate(n, t1 + 1.0, t1 + AFTER_S)) for n in ("master", "slave")}
-        pre = s.slave_since(t0 - 3.0)
-        before = live.tracking({k: v[pre["t_send"] < t0] for k, v in pre.items() if np.ndim(v)}, settle_s=0.0)
-        series = s.slave_since(t0)
-        flood = series["t_send"] <= t1
-        during = live.tracking({k: v[flood] for k, v in series.items() if np.ndim(v)}, settle_s=0.0)
-        post = (series["t_send"] >= t1 + 1.0) & (series["t_send"] <= t1 + AFTER_S)
-        after = live.tracking({k: v[post] for k, v in series.items() if np.ndim(v)}, settle_s=0.0)
-        # How well the host kept time is judged BEFORE the flood: the flood's own harm is what is
-        # tested, and must not excuse itself.
-        level, why = _level(s, t0 - 5.0, t0)
-        why += f"; during the flood {_level(s, t0, t1)[1]}; after it {_level(s, t1 + 1.0, t1 + AFTER_S)[1]}"
-        print(f"\n{why}\nflood: {total} payloads in {t1 - t0:.1f} s = {achieved:.0f}/s over {len(FUZZ_KEYS)} keys "
-              f"(target {FUZZ_HZ:.0f}/s)\ndrops counted {drops} of sent-to-them {expect}; "
-              f"netem undecodable {undecodable}"
-              "\npublish rate before / during / after (msg/s) "
-              f"{ {n: tuple(round(x) for x in r) for n, r in rates.items()} }"
-              f"\ntracking nrmse before {before['tracking_nrmse']:.4f}, during {during['tracking_nrmse']:.4f}, "
-              f"after {after['tracking_nrmse']:.4f}; "
-              f"hold during {series['hold'][flood].mean():.1%}")
-        alive = s.alive_procs()
-        assert all(up for n, up in alive.items() if n != "web" or s.web_up), f"died under the flood: {alive}"
-        # What holds whatever the machine: nobody died, every bad payload that arrived was counted and
-        # none was acted on, the torque stayed within its limit.
-        for n in ("master", "slave"):
-            assert 0 < drops[n] <= expect[n], f"{n}: {drops[n]} drops for {expect[n]} bad payloads"
-        assert np.isfinite(series["u_s"]).all() and peak(series, "u_s") <= TAU_MAX + 1e-9
-        assert s.counter("slave", "configs") == 0 and s.counter("master", "commands") == 0, "fuzz was acted on"
-        if level == "overloaded":
-            pytest.skip(f"rates and tracking not judged ({achieved:.0f}/s reached), {why}")
-        if achieved < 0.8 * FUZZ_HZ:
-            # The flood publishes at nice 19 and DROPs: nothing a service does slows it, only a host
-            # too busy to run it (the test in a 1-CPU cgroup: 3.9-4.8 kHz with the loops overrunning
-            # 20-34 %). The test did not inject what it must, so it judges no further, and says so.
-            pytest.skip(f"the flood reached only {achieved:.0f}/s of {FUZZ_HZ:.0f}: the host starved it; {why}")
-        for n, (r0, r1, r2) in rates.items():
-            assert r1 >= (0.8 if level == "quiet" else 0.5) * min(r0, r2), (
-                f"{n} slowed from {r0:.0f} to {r1:.0f} msg/s under the flood, {r2:.0f} after it")
-            assert drops[n] >= 0.9 * expect[n], f"{n}: only {drops[n]} of {expect[n]} bad payloads counted"
-        # Quiet: unchanged (within 2x, or 0.05). Loaded (the flood itself makes the loops overrun 15-30 %
-        # of their wake-ups on 2 cores): only a gross loss is judged. The site clock keeps the robots in
-        # real time, but the states arrive in bursts, and the slave's reference steps with them (seen:
-        # 0.024 -> 0.052 at load 5.2; 0.0075 -> 0.084 at load 7.3, slave overrunning 21 % before the
-        # flood; 0.016 -> 0.096 before the site clock). A gross loss is a slave that no longer tracks.
-        base = max(before["tracking_nrmse"], after["tracking_nrmse"])
-        bound = max(2 * base, 0.05) if level == "quiet" else max(3 * base, 0.15)
-        assert during["tracking_nrmse"] < bound, (before["tracking_nrmse"], during["tracking_nrmse"],
-                                                  after["tracking_nrmse"], level)
-
-
-# --- crafted master messages: no master and no proxy traffic, only the script reaches the slave ----
-
-
-@pytest.fixture(scope="class")
-def scripted(tmp_path_factory: pytest.TempPathFactory) -> Iterator[FaultStack]:
-    """Router, netem (no delay) and slave; the test plays the master."""
-    s = FaultStack(tmp_path_factory.mktemp("scripted"), delay=0.0)
-    try:
-        s.boot(("netem", "slave"), track=False)
-        assert wait_for(lambda: s.stats.get("slave"), 20)
-        yield s
-    finally:
-        s.close()
-
-
 class TestScriptedMaster:
     """Crafted master messages; torn down before the next class starts its stack."""
 
-    def test_stale_and_duplicate_master_messages_ignored(self, scripted: FaultStack) -> None:
+    def test_stale_and_duplicate_master_messages_ignored(self, scripted: Stack) -> None:
         s = scripted
-        q0 = _slave_q(s)
+        q0 = s.slave_q()
         sm = ScriptedMaster(s.session, K.link_master_state, q0).start()
         try:
             assert s.wait_tracking(30), "the slave never tracked the scripted master"
@@ -358,11 +289,12 @@ class TestScriptedMaster:
         assert peak(series, "u_s") <= TAU_MAX + 1e-9
 
 
-    def test_jump_in_reference_stays_within_limits(self, scripted: FaultStack) -> None:
-        """A next-seq message far from the last: accepted today (no jump rejection), but the torque limit
-        and the velocity braking hold. The rejection the issue asks for is test_slave_rejects_jump below."""
+    def test_jump_in_reference_stays_within_limits(self, scripted: Stack) -> None:
+        """A next-seq message far from the last: refused by the jump rule (counted in ``jumps``) until
+        the watchdog gives up on the old reference; whatever the slave takes, the torque limit and the
+        velocity braking hold. The rule itself, exactly: test_slave_rejects_jump below."""
         s = scripted
-        q0 = _slave_q(s)
+        q0 = s.slave_q()
         sm = ScriptedMaster(s.session, K.link_master_state, q0).start()
         try:
             assert s.wait_tracking(30)
@@ -386,11 +318,11 @@ class TestScriptedMaster:
         assert dv <= V_MARGIN * V_MAX, "velocity far above the limit"
 
 
-    def test_master_clock_far_off_changes_nothing_for_the_slave(self, scripted: FaultStack) -> None:
+    def test_master_clock_far_off_changes_nothing_for_the_slave(self, scripted: Stack) -> None:
         """t_send ± 1 h: the slave judges freshness by seq and local arrival, so it accepts every message and
         does not hold; netem's age statistics (sender's clock vs its own) show the offset."""
         s = scripted
-        q0 = _slave_q(s)
+        q0 = s.slave_q()
         accepted0, stale0 = _counter_settled(s, "master_accepted"), _counter_settled(s, "master_stale")
         sm = ScriptedMaster(s.session, K.master_state, q0)  # the raw key: through the proxy, like a master
         phases: dict[float, tuple[float, float]] = {}
@@ -420,10 +352,9 @@ class TestScriptedMaster:
         assert accepted == sm.sent and stale == 0, "the slave judged messages by the sender's clock"
         for off, a in ages.items():
             assert a and all(abs(x + off * 1e3) < 1000 for x in a), f"netem's age does not show the {off} s offset"
-        level, why = _level(s, phases[0.0][0], phases[-3600.0][1])
-        print(why)
-        if level != "overloaded":
-            assert max(holds.values()) < 0.2
+        # The slave judged nothing by the sender's clock: what holds there are the scripted master's
+        # own gaps (seen only when this test process was starved), never the offset's.
+        assert holds[3600.0] <= max(holds[0.0], 0.2) and holds[-3600.0] <= max(holds[0.0], 0.2), holds
 
 
 # --- the same rules in process, cheap and exact: what SlaveSite lacks today -----------------------

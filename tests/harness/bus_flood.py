@@ -6,7 +6,7 @@ from the test's own process took a core the services then lacked, and measured t
 than the services. What the services pay for receiving, decoding and counting every payload is
 still theirs, as it would be.
 
-    python -m tests.bus_flood ENDPOINT PAYLOADS.msgpack HZ SECONDS KEY [KEY ...]
+    python -m tests.harness.bus_flood ENDPOINT PAYLOADS.msgpack HZ SECONDS KEY [KEY ...]
 
 ``PAYLOADS`` is a msgpack list of byte strings. Prints one JSON object: ``sent`` per key and the
 wall-clock ``t0`` and ``t1`` of the flood.
@@ -24,7 +24,7 @@ import msgspec
 import zenoh
 
 from shared.transport.publish import declare_control_publisher
-from tests.helpers_faults import peer_config
+from tests.harness.router import peer_config
 
 
 def main(argv: list[str]) -> int:
