@@ -10,7 +10,8 @@
 #   docker compose down                                   # removes containers and networks
 #
 # Everything is set by environment variables (defaults below) that become the same CLI flags as on
-# bare metal; `docker compose config` shows the result. The delay is changed at run time through
+# bare metal; `docker compose config` shows the result. TELEOP_CLOCK=lockstep runs the sites on the
+# proxy's lockstep clock (docs/transport.md): the run is then the in-process experiment's, exactly. The delay is changed at run time through
 # the proxy's queryable (`<prefix>/netem/config`, docs/transport.md), e.g. from the web UI.
 # Machines without a registry: scripts/make-base-image.sh, then BASE_IMAGE=teleop-base:bookworm.
 #
@@ -75,6 +76,8 @@ services:
     command: [master, --scenario, "${TELEOP_SCENARIO:-paper-2dof-sine}",
               -m, client, -e, "tcp/router_m:7447", --cfg, "scouting/gossip/enabled:false",
               --prefix, "${TELEOP_PREFIX:-teleop}", --log-level, "${TELEOP_LOG_LEVEL:-INFO}"]
+    environment:
+      TELEOP_CLOCK: "${TELEOP_CLOCK:-realtime}"
     networks: [master_site]
     depends_on:
       router_m: {condition: service_healthy}
@@ -87,6 +90,8 @@ services:
     command: [slave, --scenario, "${TELEOP_SCENARIO:-paper-2dof-sine}",
               -m, client, -e, "tcp/router_s:7447", --cfg, "scouting/gossip/enabled:false",
               --prefix, "${TELEOP_PREFIX:-teleop}", --log-level, "${TELEOP_LOG_LEVEL:-INFO}"]
+    environment:
+      TELEOP_CLOCK: "${TELEOP_CLOCK:-realtime}"
     networks: [slave_site]
     depends_on:
       router_s: {condition: service_healthy}
@@ -103,6 +108,7 @@ services:
               --jitter, "${TELEOP_JITTER:-0}", --loss, "${TELEOP_LOSS:-0}"]
     environment:
       TELEOP_DELAY: "${TELEOP_DELAY:-0.25}"   # one way, both directions; the paper's T
+      TELEOP_CLOCK: "${TELEOP_CLOCK:-realtime}"
     networks: [master_site, slave_site]
     depends_on:
       router_m: {condition: service_healthy}

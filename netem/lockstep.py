@@ -115,9 +115,10 @@ class ProxyClock:
                 "undecodable": self.undecodable, "done": self.done.is_set()}
 
     def run(self, stop: threading.Event) -> None:
-        if not self._wait_alive(stop):
+        first = self._ready(stop)
+        if first is None:
             return
-        self.k = k = self._first_step()
+        self.k = k = first
         log.info("lockstep: stepping from step %d at dt = %g s%s", k, self.dt,
                  f" to step {self.steps}" if self.steps is not None else "")
         while not stop.is_set() and (self.steps is None or k < self.steps):
@@ -191,24 +192,27 @@ class ProxyClock:
         replies = self.session.liveliness().get(self.keys.all_alive, timeout=1.0)
         return {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None}
 
-    def _wait_alive(self, stop: threading.Event) -> bool:
-        """Until both sites (and ``wait_for``) have declared their tokens: then their subscribers exist."""
+    def _ready(self, stop: threading.Event) -> int | None:
+        """Wait until both sites answer their ``last_step`` queryable (declared after their step
+        subscriber: then a step reaches them) and the ``wait_for`` participants have declared their
+        liveliness tokens; returns the first step (0 for a new run, after the sites' last step for
+        a restarted proxy), or None if stopped.
+
+        A queryable, not the sites' tokens: a proxy joining two sites' routers as a peer sees each
+        site's queryables, but a liveliness query of it is answered by one router only."""
         start = warned = time.monotonic()
+        others = self.wait_for - set(SITES)
         while not stop.is_set():
-            missing = self.wait_for - self._alive()
+            last: dict[str, int] = {}
+            for site in SITES:
+                for r in self.session.get(self.keys.last_step(site), timeout=1.0):
+                    if r.ok is not None:
+                        last[site] = max(last.get(site, -1), int(r.ok.payload.to_string()))
+            missing = (set(SITES) - set(last)) | (others - self._alive() if others else set())
             if not missing:
-                return True
+                return max(last.values()) + 1
             if time.monotonic() - warned >= self.timeout_s:
                 log.warning("lockstep: waited %.0f s for %s", time.monotonic() - start, ", ".join(sorted(missing)))
                 warned = time.monotonic()
             stop.wait(0.05)
-        return False
-
-    def _first_step(self) -> int:
-        """0 for a new run; after the sites' last step for a restarted proxy."""
-        last = -1
-        for site in SITES:
-            for r in self.session.get(self.keys.last_step(site), timeout=2.0):
-                if r.ok is not None:
-                    last = max(last, int(r.ok.payload.to_string()))
-        return last + 1
+        return None

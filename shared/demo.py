@@ -277,7 +277,8 @@ def run_lockstep(args: argparse.Namespace, scenario: Scenario, session: zenoh.Se
     keys, streams, stats = Keys(), {"master": SeqStream(), "slave": SeqStream()}, live.StatsRecorder()
     subs = [session.declare_subscriber(keys.master_state, streams["master"]),
             session.declare_subscriber(keys.slave_state, streams["slave"]),
-            session.declare_subscriber(keys.stats("netem"), stats)]
+            session.declare_subscriber(keys.stats("netem"), stats),
+            session.declare_subscriber(keys.stats("record"), stats)]
     # After the subscribers: the proxy waits for this token, so the summary misses no step.
     token = session.liveliness().declare_token(keys.alive("demo"))
     missing = wait_ready(session, keys, {"netem", "slave", "master"}, children, stop)
@@ -311,6 +312,8 @@ def run_lockstep(args: argparse.Namespace, scenario: Scenario, session: zenoh.Se
             # Imported here: only this summary needs the experiment's metrics (and their plotting imports).
             from shared.experiment import jsonable, run_metrics, summary_line
 
+            if args.record:
+                wait_recorded(stats, steps, stop)
             m = run_metrics(scenario, lockstep_series(streams["master"].messages()[:steps],
                                                       streams["slave"].messages()[:steps], scenario.dt),
                             scenario.duration / wall)
@@ -321,6 +324,16 @@ def run_lockstep(args: argparse.Namespace, scenario: Scenario, session: zenoh.Se
                     json.dump(jsonable(m), f, indent=2)
             return 0
     return None
+
+
+def wait_recorded(stats: live.StatsRecorder, steps: int, stop: threading.Event, timeout: float = 30.0) -> None:
+    """Until the recorder says it wrote ``steps`` messages of each site (its stats, once a second)."""
+    end = time.monotonic() + timeout
+    while not stop.wait(0.2) and time.monotonic() < end:
+        last = stats.get("record")[-1]["streams"] if stats.get("record") else {}
+        if all(last.get(k, {}).get("received", 0) >= steps for k in ("master/state", "slave/state")):
+            return
+    say("demo", f"the recorder did not report all {steps} steps of both sites within {timeout:.0f} s")
 
 
 def lockstep_series(master: list[bytes], slave: list[bytes], dt: float) -> dict:

@@ -1,20 +1,18 @@
-"""Shared fixtures: built-in scenarios shortened for the test budget."""
+"""Shared fixtures (the helpers themselves live in ``tests/harness/``)."""
 
 from __future__ import annotations
 
 import os
-import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+import zenoh
+
+from tests.harness.web import two_sessions
 
 ROOT = Path(__file__).resolve().parents[1]
 ARTIFACTS = ROOT / "tests" / "artifacts"
-# The whole run's budget. The suite takes ~17 min on this 2-core machine; CI stops a run at 90 min
-# and then judges nothing. A host so slow that 65 min are gone skips the tests not yet started,
-# each saying why, and the run still ends with a verdict (pytest-timeout bounds the one running).
-BUDGET_S = float(os.environ.get("TELEOP_TEST_BUDGET_S", "3900"))
-_START = time.monotonic()
 
 
 def robot_data_dir() -> Path | None:
@@ -38,8 +36,7 @@ def _no_zenoh_env(monkeypatch: pytest.MonkeyPatch) -> None:
         monkeypatch.delenv("ZENOH_CONFIG")
 
 
-def pytest_runtest_setup(item: pytest.Item) -> None:
-    spent = time.monotonic() - _START
-    if spent > BUDGET_S:
-        pytest.skip(f"the run's budget is spent ({spent / 60:.0f} of {BUDGET_S / 60:.0f} min, "
-                    f"TELEOP_TEST_BUDGET_S): this host ran the suite several times slower than usual")
+@pytest.fixture
+def web_sessions() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
+    """Two peer sessions on loopback: the page's, and a test session that watches and fakes."""
+    yield from two_sessions()

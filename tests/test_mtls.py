@@ -5,7 +5,8 @@ over ``tls/`` with certificates made by scripts/make-test-certs.sh, each demandi
 certificate (``enable_mtls``). The real services run as clients of their own site's router over
 plain TCP (master and netem at the master site, the slave at the other), so every message between
 the sites crosses the TLS link and nothing else: multicast and gossip are off, the routers have no
-other link. Checked: the slave tracks the master's reference, delayed by netem, over that link; a
+other link. Checked, on the lockstep clock: every step of both sites arrives, and the slave acts on the master's
+message of exactly T earlier, which only that link can have carried; a
 client presenting no certificate, or one signed by another CA, is refused and receives nothing;
 one with a certificate of the right CA (the positive control) receives the streams.
 """
@@ -18,13 +19,16 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
-import numpy as np
+import msgspec
 import pytest
 import zenoh
 
 from shared.analysis import live
-from tests.helpers_faults import FaultStack, peer_config
-from tests.test_services import ROOT, SCENARIO, K, conditions, free_port, tracking_bound, wait_for, windows_between
+from shared.messages import SlaveState
+from tests.harness.net import free_port
+from tests.harness.procs import ROOT
+from tests.harness.router import open_session, peer_config
+from tests.harness.stack import SCENARIO, K, Stack
 
 DEPLOY = ROOT / "deploy" / "zenoh"
 DELAY = 0.25
@@ -56,10 +60,12 @@ def tls_client(endpoint: str, ca: Path, pair: tuple[Path, Path] | None, mode: st
     return conf
 
 
-class MtlsStack(FaultStack):
+class MtlsStack(Stack):
     """Master site (router_m, netem, master) and slave site (router_s, slave) joined only by TLS."""
 
     def boot_sites(self, certs: Path) -> MtlsStack:
+        from shared.transport.lockstep import SeqStream
+
         self.m_tcp, self.s_tcp = self.endpoint, f"tcp/127.0.0.1:{free_port()}"
         self.tls = f"tls/127.0.0.1:{free_port()}"
         self.start("router_m", "-c", str(DEPLOY / "router-master-mtls.json5"), "-l", self.m_tcp, "-l", self.tls,
@@ -67,16 +73,18 @@ class MtlsStack(FaultStack):
         self.start("router_s", "-c", str(DEPLOY / "router-slave-mtls.json5"), "-l", self.s_tcp, "-e", self.tls,
                    *tls_flags(certs, "router_s", "connect"), command="router")
         # The test's monitor sits at the slave site: what it sees of the master site came over TLS.
-        assert wait_for(lambda: self._try_open(peer_config(self.s_tcp, "client")), 30), "router_s did not come up"
-        self.slave_stream, self.stats, self.master_raw = (live.StreamRecorder(), live.StatsRecorder(),
-                                                          live.StreamRecorder())
+        self.session = open_session(self.s_tcp, mode="client")
+        self.slave_stream, self.stats = live.StreamRecorder(), live.StatsRecorder()
+        self.slave_seq, self.master_seq = SeqStream(), SeqStream()
         self._subs = [self.session.declare_subscriber(k, cb) for k, cb in
                       ((K.slave_state, self.slave_stream), (K.all_stats, self.stats), (K.master_state,
-                                                                                      self.master_raw))]
+                                                                                      self.master_seq),
+                       (K.slave_state, self.slave_seq))]
         m, s = ["-m", "client", "-e", self.m_tcp], ["-m", "client", "-e", self.s_tcp]
-        self.start("netem", *m, "--delay", str(DELAY))
-        self.start("master", *m, "--scenario", SCENARIO)
-        self.start("slave", *s, "--scenario", SCENARIO)
+        lockstep = ["--clock", "lockstep"]
+        self.start("netem", *m, *lockstep, "--delay", str(DELAY))
+        self.start("master", *m, *lockstep, "--scenario", SCENARIO)
+        self.start("slave", *s, *lockstep, "--scenario", SCENARIO)
         self.wait_alive({"netem", "master", "slave"})
         assert self.wait_tracking(60), "the slave never tracked over the TLS link"
         return self
@@ -93,46 +101,19 @@ def sites(tmp_path: Path) -> Iterator[tuple[MtlsStack, Path, Path]]:
         s.close()
 
 
-def reference_lag(master: list[tuple[float, bytes]], series: dict[str, np.ndarray]) -> tuple[float, float]:
-    """The lag (s) at which the master's own q best matches the slave's q_ref, and the relative RMS
-    mismatch there: the slave's reference is the master's state, ``lag`` later (one clock: loopback)."""
-    from shared.transport.codec import master_state_decoder
-
-    dec = master_state_decoder(2)
-    msgs = [dec.decode(p) for _, p in master]
-    t_m, q_m = np.array([m.t_send for m in msgs]), np.array([m.q for m in msgs])
-    ok = ~series["hold"]
-    t_s, ref = series["t_send"][ok], series["q_ref"][ok]
-    best = (np.nan, np.inf)
-    for lag in np.arange(0.0, 1.0, 0.005):
-        inside = (t_s - lag >= t_m[0]) & (t_s - lag <= t_m[-1])
-        if inside.sum() < 500:
-            continue
-        guess = np.column_stack([np.interp(t_s[inside] - lag, t_m, q_m[:, j]) for j in range(q_m.shape[1])])
-        err = np.sqrt(np.mean((guess - ref[inside]) ** 2)) / np.sqrt(np.mean(ref[inside] ** 2))
-        if err < best[1]:
-            best = (float(lag), float(err))
-    return best
-
-
 def test_slave_tracks_over_mtls_and_strangers_are_refused(sites: tuple[MtlsStack, Path, Path]) -> None:
     s, certs, other = sites
-    t0 = time.time()
-    time.sleep(6.0)
-    t1 = time.time()
-    series = s.slave_since(t0)
-    track = live.tracking(series, settle_s=0.0)
-    lag, mismatch = reference_lag(s.master_raw.since(t0 - 2.0), series)
-    level, why = conditions([windows_between(s.stats, n, t0, t1) for n in ("master", "slave")])
-    print(f"\nover mutual TLS ({why}): {len(series['t'])} slave states, hold {track['hold_fraction']:.1%}, "
-          f"tracking nrmse {track['tracking_nrmse']:.4f}; q_ref = master's q {lag * 1e3:.0f} ms later "
-          f"(relative mismatch {mismatch:.3f})")
-    # Always: the slave's reference is the master's own state, delayed by about netem's T, which can
-    # only have come across the TLS link (the sites have no other).
-    assert mismatch < 0.1 and DELAY - 0.02 <= lag <= DELAY + 0.3, (lag, mismatch)
-    assert track["hold_fraction"] < 0.5
-    if level != "overloaded":
-        assert track["tracking_nrmse"] < tracking_bound(level), why
+    assert s.wait_steps(1500)
+    dec = msgspec.msgpack.Decoder(SlaveState)
+    ss = [dec.decode(p) for p in s.slave_seq.messages()]
+    d = round(DELAY / 1e-3)
+    # Every step of both sites crossed to this monitor (at the slave's site), and the slave acted on
+    # the master's message of exactly T earlier: the master's stream crossed the TLS link too.
+    assert [x.seq for x in ss] == list(range(len(ss))) and len(s.master_seq) >= len(ss) - 1
+    assert all(x.echo_seq == (x.seq - d if x.seq >= d else -1) for x in ss)
+    assert not any(x.hold for x in ss[d:])
+    track = live.tracking(live.slave_series([(0.0, p) for p in s.slave_seq.messages()]))
+    print(f"\nover mutual TLS: {len(ss)} steps, tracking nrmse {track['tracking_nrmse']:.4f}")
 
     # Strangers at the TLS port. Positive control first: the right CA's certificate gets the streams.
     ca = certs / "ca.pem"

@@ -6,8 +6,10 @@
 The proxy host is the only one with a leg in both nets, and it does not forward IP (the master and
 slave hosts even have their default route through it, so only that stops them). Every service is
 started with ``ip netns exec`` and explicit ``--listen``/``--connect`` endpoints, exactly as on real
-hosts, and the checks are those of ``tests/test_compose.py``: the layout, tracking, the measured
-delay, the delay changed at run time, netem stopped -> watchdog hold, restarted -> resumed.
+hosts, on the lockstep clock (``TELEOP_CLOCK=lockstep``), and the checks are those of
+``tests/test_compose.py`` (``tests/harness/sites.py``): the layout, every step once and equal to the
+in-process experiment's, the delay exact in steps, changed at run time, netem stopped -> nothing
+crosses and nothing steps, restarted -> the run goes on.
 
 The addresses exist only inside the namespaces this test creates, so nothing leaves the machine,
 and several runs at once do not clash. A fixture finalizer kills every process and deletes the
@@ -28,27 +30,26 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
+import msgspec
 import pytest
 
-from shared.messages import MasterState, SlaveState
-from tests.test_compose import (
-    BOUNDS,
+from shared.messages import SlaveState
+from tests.harness.sites import (
     DELAY,
+    DT,
     K,
     Runner,
-    check_delay_and_tracking,
     check_link_cut,
+    check_lockstep_run,
     check_runtime_delay,
     check_unreachable,
+    contiguous,
     finish,
     probe,
     sample_sites,
     start_probe,
     wait_resumed,
-    within,
 )
-from tests.test_services import conditions
 
 ROOT = Path(__file__).resolve().parents[1]
 M_ADDR, P_M_ADDR, P_S_ADDR, S_ADDR = "10.77.1.1", "10.77.1.2", "10.77.2.1", "10.77.2.2"
@@ -90,7 +91,7 @@ class Hosts:
 
     def start(self, host: str, name: str, *args: str, env: dict[str, str] | None = None) -> subprocess.Popen:
         log = open(self.logs / f"{name}.log", "ab")  # noqa: SIM115 - owned by the process
-        env = {**os.environ, "PYTHONPATH": str(ROOT), **(env or {})}
+        env = {**os.environ, "PYTHONPATH": str(ROOT), "TELEOP_CLOCK": "lockstep", **(env or {})}
         env.pop("ZENOH_CONFIG", None)
         p = subprocess.Popen(["ip", "netns", "exec", self.ns[host], *teleop_argv(), *args], stdout=log,
                              stderr=subprocess.STDOUT, cwd=ROOT, env=env)
@@ -202,8 +203,8 @@ def test_three_hosts_through_netem(hosts: Hosts) -> None:
     check_unreachable(reach["proxy"], [(M_ADDR, PORT), (S_ADDR, PORT)], [])
     wait_resumed(h.runner("slave"), S_EP)  # the link is up end to end: the slave left its start-up hold
     m, s = sample_sites(h.runner("master"), h.runner("slave"), M_EP, S_EP)
-    report = check_delay_and_tracking(m, s)
-    check_runtime_delay(h.runner("master"), M_EP, 0.1, str(report["level"]))
+    report = check_lockstep_run(m, s)
+    check_runtime_delay(h.runner("master"), M_EP, 0.1)
     assert h.stop("netem") == 0, h.tails()
     check_link_cut(h.runner("master"), h.runner("slave"), M_EP, S_EP)
     h.start_netem()
@@ -244,21 +245,13 @@ def test_tls_between_sites(hosts: Hosts, tmp_path: Path) -> None:
     wait_resumed(h.runner("slave"), local)
     s = probe(h.runner("slave"), {"connect": local, "seconds": 2.0,
                                   "sub": [K.link_master_state, K.slave_state, K.stats("slave"), K.stats("netem")]})
-    # The master's stats stay at its site; the slave's loop and the proxy show how the host kept time.
-    level, why = conditions([s.json(K.stats("slave"))], proxy=s.json(K.stats("netem")))
-    b = BOUNDS[level]
-    print(f"slave site during the sample: {why}")
-    got = s.states(K.link_master_state, MasterState)
-    assert len(got) > 300, f"only {len(got)} master states crossed over TLS"
-    age = np.array([t - m.t_send for t, m in got]) * 1e3
-    print(f"link/master/state over TLS ({len(got)}): age p50 {np.median(age):.2f} ms")
-    assert DELAY * 1e3 - 0.5 <= age.min() and within(age.min() - DELAY * 1e3, b.age_min_ms), (level, age.min())
-    assert within(np.median(age) - DELAY * 1e3, b.age_p50_ms), (level, np.median(age))
+    # Every master state crossed the TLS link, once, in order; the slave acted on each exactly T later.
+    got = [msgspec.msgpack.decode(p, type=list)[1] for _, p in s.samples[K.link_master_state]]
+    assert len(got) > 300 and contiguous(got), f"{len(got)} master states crossed over TLS, not one per step"
     slave = [x for _, x in s.states(K.slave_state, SlaveState)]
-    held = sum(x.hold for x in slave)
-    print(f"slave on hold in {held} of {len(slave)} states over TLS")
-    # A stall > watchdog_s on a loaded machine may trip it.
-    assert slave and within(held / len(slave), b.held), (level, held, len(slave))
+    d = round(DELAY / DT)
+    assert slave and all(x.echo_seq == x.seq - d and not x.hold for x in slave if x.seq >= 2 * d), slave[-1:]
+    print(f"over TLS: {len(got)} master states, {len(slave)} slave states, each exactly {d} steps behind")
     # From the proxy host: no certificate -> refused; plain TCP to the TLS port -> refused; the
     # routers' TCP listeners are not reachable from outside their host.
     for ep in (f"tls/{S_ADDR}:{tls_port}", f"tcp/{S_ADDR}:{tls_port}"):

@@ -29,7 +29,6 @@ from shared.record.mcap_writer import RecordWriter
 from shared.record.report import write_report
 from shared.record.schema import codec_for, struct_schema, struct_to_json
 from shared.scenario import load
-from tests.record_gaps import PAIRS, judge_gaps
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -198,21 +197,27 @@ def services() -> Iterator[str]:
                 p.wait()
 
 
-def test_live_record_is_complete(services: str, tmp_path: Path) -> None:
-    out = tmp_path / "live.mcap"
-    proc = _teleop("record", "-e", services, "--out", str(out), "--duration", "4", stdout=subprocess.PIPE, text=True)
-    stdout, _ = proc.communicate(timeout=120)
-    assert proc.returncode == 0, stdout
-    rec = read_record(out)
-    assert rec.finalized and not rec.error
-    assert {"/master/state", "/slave/state", "/link/master/state", "/link/slave/state", "/master/stats",
-            "/slave/stats", "/netem/stats", "/record/stats"} <= set(rec.topics())
-    assert rec.meta("channel", "delay_s") == 0.25 and rec.meta("teleop", "kind") == "live"
-    stats = json.loads(rec.messages["/record/stats"][-1].data)
-    assert stats["overflow"] == 0 and stats["undecodable"] == 0 and stats["queued"] == 0  # the recorder's own queue
-    seqs = {t: [m.sequence for m in rec.messages[t]] for pair in PAIRS for t in pair}
-    loops = [[json.loads(m.data) for m in rec.messages[t]] for t in ("/master/stats", "/slave/stats")]
-    judge_gaps(seqs, loops, min_msgs=1000)  # ~4 s at 1 kHz (fewer when the machine starves the loops)
+def test_lockstep_record_holds_every_message_of_the_experiments_record(tmp_path: Path) -> None:
+    """``teleop demo --lockstep --record`` against ``teleop experiment``: the same messages, every field,
+    bit for bit (the records' JSON writes floats in their shortest exact form), and every step once."""
+    demo = subprocess.run([sys.executable, "-m", "shared.cli", "demo", "--headless", "--lockstep", "--port", "0",
+                           "--duration", "1.5", "--record", str(tmp_path / "live.mcap")],
+                          cwd=ROOT, capture_output=True, text=True, timeout=240)
+    assert demo.returncode == 0, demo.stdout[-3000:]
+    exp = subprocess.run([sys.executable, "-m", "shared.cli", "experiment", "--scenario", "paper-2dof-sine",
+                          "--duration", "1.5", "--out", str(tmp_path / "exp"), "--no-progress"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=240)
+    assert exp.returncode == 0, exp.stderr[-3000:]
+    live, offline = read_record(tmp_path / "live.mcap"), read_record(tmp_path / "exp" / "record.mcap")
+    assert live.finalized and not live.error and offline.finalized
+    for topic in ("/master/state", "/slave/state"):
+        got, want = [m.data for m in live.messages[topic]], [m.data for m in offline.messages[topic]]
+        assert len(want) == 1500 and got == want, topic
+    # The proxy's copies too: every released message, in order, none lost (T = 250 steps of 1500).
+    for topic in ("/link/master/state", "/link/slave/state"):
+        assert [m.sequence for m in live.messages[topic]] == list(range(1250)), topic
+    stats = json.loads(live.messages["/record/stats"][-1].data)
+    assert stats["overflow"] == 0 and stats["undecodable"] == 0 and stats["queued"] == 0
 
 
 def test_live_recorder_killed_with_sigkill_keeps_all_but_the_last_second(services: str, tmp_path: Path) -> None:

@@ -19,8 +19,9 @@ import zenoh
 
 from shared.messages import MasterState
 from shared.transport.codec import encode
-from tests.helpers_faults import FaultStack
-from tests.test_services import ROOT, SCENARIO, K, wait_for
+from tests.harness.net import wait_for
+from tests.harness.procs import ROOT
+from tests.harness.stack import SCENARIO, K, Stack
 
 DEPLOY = ROOT / "deploy" / "zenoh"
 ROLES = ("master", "slave", "netem", "web", "monitor")
@@ -62,8 +63,11 @@ def open_retry(conf: zenoh.Config, timeout: float = 60.0) -> zenoh.Session:
             time.sleep(0.5)
 
 
-class SecuredStack(FaultStack):
-    """The router of deploy/zenoh/router.json5, and the services as its clients."""
+class SecuredStack(Stack):
+    """The router of deploy/zenoh/router.json5, and the services as its clients (real time)."""
+
+    def __init__(self, tmp: Path) -> None:
+        super().__init__(tmp, clock="realtime")
 
     def boot_router(self) -> SecuredStack:
         # cwd is the repository (Stack.start): the router file names its dictionary relative to it.

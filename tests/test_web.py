@@ -11,12 +11,9 @@ import bisect
 import json
 import math
 import re
-import shutil
 import socket
-import subprocess
-import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import msgspec
@@ -32,87 +29,21 @@ from shared.scenario import load
 from shared.transport.codec import encode, master_state_decoder, operator_command_decoder, slave_state_decoder
 from shared.transport.keys import Keys
 from tests.harness.net import free_port, zconf
-from tests.record_gaps import judge_gaps
-from tests.test_services import conditions, windows_between
+from tests.harness.web import FLAGS, Collector, WebStack, chromium_or_skip, fake_proxy, step, wait_for
 from web.app import WebApp
 from web.bus import Bus
 
 ROOT = Path(__file__).resolve().parents[1]
-CHROMIUM = "/usr/bin/chromium"
-FLAGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-         "--disable-component-update", "--disable-sync", "--no-first-run", "--disable-quic"]
-# The paper's 2-DOF arms with the operator off: the master rests at q = 0 until the gizmo moves it.
-SCENARIO = 'base = "paper-2dof-sine"\nduration = 600.0\n[operator]\nkind = "off"\n'
 
 
-def step(text: str) -> None:
-    """Progress on stdout (pytest -s), so a slow machine shows where the time goes."""
-    print(f"[{time.strftime('%H:%M:%S')}] {text}", flush=True)
-
-
-def wait_for(cond: Callable[[], object], timeout: float, what: str, step: float = 0.05) -> object:
-    """Poll ``cond`` (sleeping, never spinning) until it is truthy; fail naming ``what``."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        value = cond()
-        if value:
-            return value
-        time.sleep(step)
-    raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
-
-
-class Collector:
-    """Every payload of some keys with its arrival time (the callback only appends)."""
-
-    def __init__(self, session: zenoh.Session, *keys: str) -> None:
-        self.items: dict[str, list[tuple[float, bytes]]] = {k: [] for k in keys}
-        self._subs = [session.declare_subscriber(k, self._cb(k)) for k in keys]
-
-    def _cb(self, key: str) -> Callable[[zenoh.Sample], None]:
-        out = self.items[key]
-        return lambda s: out.append((time.time(), s.payload.to_bytes()))
-
-    def undeclare(self) -> None:
-        for s in self._subs:
-            s.undeclare()
 
 
 # --- in process: the GUI's actions on a real Zenoh bus, no browser ----------------------------
 
 
-@pytest.fixture
-def sessions() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
-    """Two peer sessions on loopback: the page's, and a test session that watches and fakes."""
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    a = zenoh.open(zconf("-l", ep))
-    b = zenoh.open(zconf("-e", ep))
-    time.sleep(0.3)
-    try:
-        yield a, b
-    finally:
-        b.close()
-        a.close()
-
-
-def fake_proxy(session: zenoh.Session, keys: Keys) -> zenoh.Queryable:
-    """A netem stand-in: applies settings, refuses a delay above 1 s like a proxy that says no."""
-    settings = {"delay": 0.25, "jitter": 0.0, "loss": 0.0, "seed": 0}
-
-    def on_query(q: zenoh.Query) -> None:
-        if q.payload is not None:
-            changes = json.loads(q.payload.to_string())
-            if changes.get("delay", 0.0) > 1.0:
-                q.reply_err(json.dumps({"error": f"delay = {changes['delay']}: too long for this proxy"}))
-                return
-            settings.update(changes)
-        q.reply(keys.netem_config, json.dumps(settings))
-
-    return session.declare_queryable(keys.netem_config, on_query)
-
-
-def test_actions_publish_validated_commands(sessions, tmp_path: Path) -> None:
+def test_actions_publish_validated_commands(web_sessions, tmp_path: Path) -> None:
     """Each GUI action publishes the right message; refused input sends nothing."""
-    page_s, test_s = sessions
+    page_s, test_s = web_sessions
     keys = Keys("webtest")
     seen = Collector(test_s, keys.operator_command, keys.slave_config, keys.master_config)
     proxy = fake_proxy(test_s, keys)
@@ -216,77 +147,6 @@ def test_actions_publish_validated_commands(sessions, tmp_path: Path) -> None:
 # --- the whole page in a headless Chromium ------------------------------------------------------
 
 
-def chromium_or_skip() -> str:
-    """Chromium's path; installs Debian's package with the project's script if missing."""
-    if not Path(CHROMIUM).exists() and shutil.which("apt-get"):
-        subprocess.run(["bash", str(ROOT / "scripts" / "system-deps.sh")], check=False,
-                       capture_output=True, timeout=600)
-    if not Path(CHROMIUM).exists():
-        reason = f"{CHROMIUM} is missing and scripts/system-deps.sh could not install it"
-        print(f"SKIP: {reason}")
-        pytest.skip(reason)
-    pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
-    return CHROMIUM
-
-
-def _die_with_parent() -> None:
-    # Linux: a child gets SIGTERM if pytest itself is killed, so no service outlives the test.
-    try:
-        import ctypes
-        import signal
-
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
-
-
-class Stack:
-    """Router, netem, slave, master and web as processes on a fresh loopback port."""
-
-    def __init__(self, tmp: Path) -> None:
-        self.tmp = tmp
-        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
-        scenario = tmp / "web-test.toml"
-        scenario.write_text(SCENARIO)
-        self.procs: list[tuple[str, subprocess.Popen]] = []
-        self._start("router", "--listen", self.endpoint)
-        time.sleep(0.5)
-        common = ["-e", self.endpoint]
-        self._start("netem", *common, "--delay", "0.25")
-        self._start("slave", *common, "--scenario", str(scenario))
-        self._start("master", *common, "--scenario", str(scenario))
-        # 15 Hz instead of 30 and plain lights: the same code paths, far less software rendering
-        # for a shared 2-core machine (the environment map's prefiltering alone costs seconds).
-        self._start("web", *common, "--scenario", str(scenario), "--port", str(free_port()),
-                    "--rate", "15", "--lighting", "simple", "--record-dir", str(tmp / "rec"))
-        self.url = wait_for(self._web_url, 60.0, "teleop web to print its address", step=0.2)
-
-    def _start(self, name: str, *args: str) -> None:
-        log = (self.tmp / f"{name}.log").open("w")
-        p = subprocess.Popen([sys.executable, "-m", "shared.cli", name, *args], cwd=ROOT, stdout=log,
-                             stderr=subprocess.STDOUT, preexec_fn=_die_with_parent)
-        self.procs.append((name, p))
-
-    def _web_url(self) -> str | None:
-        for name, p in self.procs:
-            assert p.poll() is None, f"{name} exited early:\n{self.log(name)}"
-        m = re.search(r"serving (http://\S+)", self.log("web"))
-        return m.group(1) if m else None
-
-    def log(self, name: str) -> str:
-        return (self.tmp / f"{name}.log").read_text()
-
-    def stop(self) -> None:
-        for _, p in reversed(self.procs):
-            p.terminate()
-        for name, p in reversed(self.procs):
-            try:
-                p.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                print(f"{name} did not stop on SIGTERM")
-
-
 # Finds the gizmo's translation arrows, as viser's own e2e tests do: the arrows' hit targets are
 # invisible CylinderGeometry meshes under the transform-controls node. For each: its screen point
 # and its direction in the parent (/master) frame, plus pixels per 0.1 m along that frame's x.
@@ -322,7 +182,7 @@ def test_browser_drag_moves_master_and_slave(tmp_path: Path, artifacts: Path) ->
     from playwright.sync_api import sync_playwright
 
     keys = Keys("teleop")
-    stack = Stack(tmp_path)
+    stack = WebStack(tmp_path)
     session = zenoh.open(zconf("-e", stack.endpoint))
     seen = Collector(session, keys.master_state, keys.slave_state, keys.operator_command)
     stats = live.StatsRecorder()
@@ -331,15 +191,6 @@ def test_browser_drag_moves_master_and_slave(tmp_path: Path, artifacts: Path) ->
         step(f"stack up at {stack.url}")
         wait_for(lambda: seen.items[keys.master_state] and seen.items[keys.slave_state], 120.0,
                  "master and slave states")
-        # The page's timing (the slave T behind the master) says nothing on a host whose 1 kHz loops
-        # already fall behind without a browser (seen: a host slowed ~3x, slave overrunning 91 %, the
-        # page 3 min to load and starved after): judged from 5 s of the loops' own stats, before it.
-        t_gate = time.time()
-        time.sleep(5.0)
-        level, why = conditions([windows_between(stats, n, t_gate, time.time()) for n in ("master", "slave")])
-        step(f"before the browser: {why}")
-        if level == "overloaded":
-            pytest.skip(f"the drag is not judged: the loops were overloaded before the browser started ({why})")
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=executable, args=FLAGS, headless=True)
             page = browser.new_page(viewport={"width": 1200, "height": 760})
@@ -420,14 +271,19 @@ def test_browser_drag_moves_master_and_slave(tmp_path: Path, artifacts: Path) ->
             # Each from its own rest (the slave sits up to its wander off the master's: 6.6 mrad once,
             # which pulled a fit on absolute positions to 0.165 s), over 3 s of the master's motion.
             t_end = t_m + 3.0
-            wait_for(lambda: seen.items[keys.slave_state][-1][0] > t_end + 2.0, 30.0, "the slave's path", step=0.2)
-            lag, residual = follow_lag(seen, keys, t_drag, t_end, q_rest, q_rest_slave)
+            # Send times are the lockstep clock's (simulated): the windows are on that clock too.
+            wait_for(lambda: slave_state_decoder(2).decode(seen.items[keys.slave_state][-1][1]).t_send > t_end + 2.0,
+                     120.0, "the slave's path", step=0.2)
+            lag, residual = follow_lag(seen, keys, t_m - 0.2, t_end, q_rest, q_rest_slave)
             lag_ref = t_r - t_m
-            trace = drag_trace(seen, keys, t_drag - 1.0, t_s + 0.5, q_rest, q_rest_slave, artifacts / "web-drag.csv")
+            trace = drag_trace(seen, keys, t_m - 1.0, t_s + 0.5, q_rest, q_rest_slave, artifacts / "web-drag.csv")
             trace += (f"\nslave's wander at rest {wander * 1e3:.1f} mrad; its reference moved {lag_ref:.3f} s after "
                       f"the master; its path lies {lag:.3f} s behind the master's (RMS {residual * 1e3:.1f} mrad); "
                       f"crossings: slave {t_s - t_m:.3f} s after the master")
-            assert 0.2 < lag_ref < 1.5, f"the slave's reference moved {lag_ref:.3f} s after the master\n{trace}"
+            # Send times are the lockstep clock's simulated time: the reference, the delayed master itself,
+            # moves exactly T = 0.25 s after it, however slowly the host ran the steps.
+            assert lag_ref == pytest.approx(0.25, abs=1e-9), f"the slave's reference moved {lag_ref:.3f} s after " \
+                f"the master\n{trace}"
             # The fit scatters with the slave's wander (0.200-0.365 s seen from rests; the reference, noise-free,
             # is the exact check above): behind the master, by more than 0.1 s as before, and within 1.5 s.
             assert 0.1 < lag < 1.5, f"the slave's path lies {lag:.3f} s behind the master's (delay 0.25 s)\n{trace}"
@@ -564,7 +420,7 @@ def test_record_button_writes_a_complete_mcap(tmp_path: Path) -> None:
 
     from tests.viser_client import ViserClient
 
-    stack = Stack(tmp_path)
+    stack = WebStack(tmp_path)
     client = None
     try:
         keys = Keys("teleop")
@@ -587,7 +443,8 @@ def test_record_button_writes_a_complete_mcap(tmp_path: Path) -> None:
         partial = read_record(path)
         assert not partial.finalized
         lag = t_read - partial.messages["/master/state"][-1].publish_time * 1e-9
-        assert lag < 1.5, f"the file on disk ends {lag:.2f} s before now (chunks not flushed)"
+        # Flushed about once a second; 10 s only fails a recorder that does not flush (on any host).
+        assert lag < 10.0, f"the file on disk ends {lag:.2f} s before now (chunks not flushed)"
         client.click(button)
         line = wait_for(lambda: next((c for c in client.markdown() if c.startswith("Record: saved `")), None),
                         30.0, "the page to say the record is saved")
@@ -610,13 +467,8 @@ def test_record_button_writes_a_complete_mcap(tmp_path: Path) -> None:
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
         seqs: dict[str, list[int]] = {t: [] for t in ("/master/state", "/slave/state", "/link/master/state",
                                                       "/link/slave/state")}
-        # With the loops' own statistics, as recorded: how well the machine kept time meanwhile.
-        loops: dict[str, list[dict]] = {"/master/stats": [], "/slave/stats": []}
-        for _, channel, message in reader.iter_messages(topics=[*seqs, *loops]):
-            if channel.topic in seqs:
-                seqs[channel.topic].append(message.sequence)
-            else:
-                loops[channel.topic].append(json.loads(message.data))
+        for _, channel, message in reader.iter_messages(topics=[*seqs]):
+            seqs[channel.topic].append(message.sequence)
     assert {"teleop", "versions", "hosts", "scenario", "parameters", "controller", "channel",
             "record_stats"} <= set(meta)
     teleop = meta["teleop"]
@@ -625,8 +477,7 @@ def test_record_button_writes_a_complete_mcap(tmp_path: Path) -> None:
     assert meta["versions"]["mcap"] and meta["hosts"]["web"] == socket.gethostname()
     stats = json.loads(meta["record_stats"]["overflow"]), json.loads(meta["record_stats"]["undecodable"])
     assert stats == (0, 0)
-    # The page's process also renders the UI: when it is starved for over Zenoh's 1 ms
-    # wait_before_drop, the publisher's real-time queue toward it drops (the recorder's side; seen
-    # once on a fresh-clone CI run: 4 of 4694). tests/record_gaps.py has the bounds.
-    step(judge_gaps(seqs, list(loops.values()), min_msgs=2000).replace("\n", "; "))  # ~4.5 s at 1 kHz
+    # On the lockstep clock every state is published BLOCK: from the click on, every step is there once.
+    for topic, seq in seqs.items():
+        assert len(seq) > 1000 and seq == list(range(seq[0], seq[0] + len(seq))), (topic, len(seq))
 

@@ -4,16 +4,15 @@ The fast tests drive :meth:`SlaveSite.configure` / :meth:`MasterSite.configure` 
 formatting directly. The slow ones run real processes on a fresh loopback port (router, netem at
 0.25 s, slave, master; and ``teleop web`` for the page), send ``{"controller": ...}`` over the
 config keys or from the page's dropdown through viser's websocket, and read back what each service
-reports it runs from its stats (``info.controller``). Tracking bounds follow
-:func:`tests.test_services.conditions`: judged on a quiet or loaded machine, skipped (saying why)
-on an overloaded one; that the sites switch, refuse bad input and leave hold is asserted always.
+reports it runs from its stats (``info.controller``). The services run on the lockstep clock, so the
+tracking after a switch is the run's, not the host's.
 """
 
 from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -27,12 +26,26 @@ from shared.scenario import load
 from shared.teleop import IsmcMaster, IsmcSlave, MasterSite, SlaveSite, with_controller
 from shared.transport.codec import peek_header
 from shared.transport.keys import Keys
-from tests import test_services, test_web
-from tests.test_services import DELAY, K, Stack, conditions, wait_for, windows_between
+from tests.harness.net import free_port, wait_for
+from tests.harness.stack import DELAY, K, Stack
+from tests.harness.web import Collector, WebStack, step, zconf
+from tests.harness.web import wait_for as wait_for_what
 from web.status import controller_text, running
 
-stack = test_services.stack  # the fixtures: a Stack per test, killed in its finally;
-sessions = test_web.sessions  # two peer sessions on loopback
+
+@pytest.fixture
+def stack(tmp_path: Path) -> Iterator[Callable[..., Stack]]:
+    made: list[Stack] = []
+
+    def make() -> Stack:
+        made.append(Stack(tmp_path))
+        return made[-1].boot()
+
+    try:
+        yield make
+    finally:
+        for s in made:
+            s.close()
 
 # --- fast: the sites' configure ---------------------------------------------------------------
 
@@ -137,7 +150,7 @@ def test_page_shows_what_each_site_reports() -> None:
     assert controller_text(running(old, now)) == "master **?** · slave **?**"
 
 
-def test_page_labels_follow_the_sites_reports(sessions, tmp_path: Path) -> None:  # noqa: ANN001
+def test_page_labels_follow_the_sites_reports(web_sessions, tmp_path: Path) -> None:  # noqa: ANN001
     """In process on a real bus: the labels and the Run folder show what each site's stats say, a
     mismatch called out; the Apply button's action sends to both sites, a refused kind sends nothing."""
     import viser
@@ -145,10 +158,10 @@ def test_page_labels_follow_the_sites_reports(sessions, tmp_path: Path) -> None:
     from web.app import WebApp
     from web.bus import Bus
 
-    page_s, test_s = sessions
+    page_s, test_s = web_sessions
     keys = Keys("ctrltest")
-    configs = test_web.Collector(test_s, keys.master_config, keys.slave_config, keys.operator_command)
-    server = viser.ViserServer(host="127.0.0.1", port=test_web.free_port(), verbose=False)
+    configs = Collector(test_s, keys.master_config, keys.slave_config, keys.operator_command)
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
     bus = Bus(page_s, keys, 2, query_timeout=0.5)
     try:
         app = WebApp(server, bus, load("paper-2dof-sine"), record_dir=tmp_path)
@@ -158,7 +171,7 @@ def test_page_labels_follow_the_sites_reports(sessions, tmp_path: Path) -> None:
             for site, kind in (("master", master), ("slave", slave)):
                 test_s.put(keys.stats(site), json.dumps({"loop": {}, "drops": {}, "counters": {},
                                                          "info": {"controller": kind}}))
-            test_web.wait_for(lambda: running(bus) == {"master": master, "slave": slave}, 5.0, "the stats")
+            wait_for_what(lambda: running(bus) == {"master": master, "slave": slave}, 5.0, "the stats")
             app.status(time.time())
 
         report("pd", "ismc")
@@ -172,7 +185,7 @@ def test_page_labels_follow_the_sites_reports(sessions, tmp_path: Path) -> None:
         resets = app.actions.resets
         assert not app.actions.set_controller("kalman").ok
         assert app.actions.set_controller("wave").ok and app.actions.resets == resets + 1  # plots clear
-        test_web.wait_for(lambda: all(configs.items[k] for k in (keys.master_config, keys.slave_config)), 3.0,
+        wait_for_what(lambda: all(configs.items[k] for k in (keys.master_config, keys.slave_config)), 3.0,
                           "the configs")
         time.sleep(0.3)
         assert [json.loads(p) for _, p in configs.items[keys.master_config]] == [{"controller": "wave"}]
@@ -207,19 +220,17 @@ def switch(s: Stack, payload: dict) -> float:
     return time.time()
 
 
-def tracks_after(s: Stack, t_switch: float, seconds: float) -> dict:
-    """The slave's tracking over ``seconds`` from when the restarted master's stream reaches it.
+def tracks_after(s: Stack, k_switch: int, seconds: float) -> dict:
+    """The slave's tracking over ``seconds`` of simulated time from when the restarted master's
+    stream reaches it (``T`` after step ``k_switch``); :func:`live.tracking` skips its first second.
 
     The restarted slave takes what is in flight at once (the old master's last ``T`` of messages);
-    the fresh master's, from rest, arrive ``T`` after the switch: the window starts then, and
-    :func:`live.tracking` skips its first second of settling too.
+    the fresh master's, from rest, arrive ``T`` after the switch.
     """
-    t_from = t_switch + DELAY
-    time.sleep(max(0.0, t_from - time.time()) + seconds)
-    series = live.slave_series(s.slave_stream.since(t_from))
-    assert series["t"].size > 500, f"only {series['t'].size} slave states in {seconds:g} s"
-    # Not "no hold at all": a stalled machine can starve the slave past its watchdog (100 ms) now and then.
-    assert series["hold"].mean() < 0.5, f"the slave held {series['hold'].mean():.0%} of the time after the switch"
+    k_from = k_switch + round(DELAY / 1e-3)
+    assert s.wait_steps(k_from + round(seconds / 1e-3) - len(s.slave_seq))
+    series = live.slave_series([(0.0, p) for p in s.slave_seq.messages()[k_from:]])
+    assert not series["hold"][-100:].any(), "the slave holds after the switch"
     return live.tracking(series)
 
 
@@ -227,20 +238,18 @@ def test_services_switch_controller_and_refuse_a_bad_one(stack: Callable[..., St
     s = stack()
     assert wait_for(lambda: reported(s, "master") == "ismc" and reported(s, "slave") == "ismc", 10), \
         "the services do not report their controller"
-    # The same law before any switch, on the same machine at the same load: the yardstick for "tracks
-    # again" after switching back.
-    t_up = time.time()
-    time.sleep(4.0)
-    before = live.tracking(live.slave_series(s.slave_stream.since(t_up)))  # from 1 s after start-up
+    # The same law before any switch: the yardstick for "tracks again" after switching back.
+    assert s.wait_steps(3000)
+    before = live.tracking(live.slave_series([(0.0, p) for p in s.slave_seq.messages()]))
     seq_before = peek_header(s.slave_stream.payloads[-1][1]).seq
     lines = [f"ismc before any switch: tracking nrmse {before['tracking_nrmse']:.4f}, max error "
              f"{before['tracking_max_error']:.4f} rad"]
 
     # ismc -> pd: both restart from rest with the new law, report it, and the slave tracks again.
-    t_pd = switch(s, {"controller": "pd"})
+    t_pd, k_pd = switch(s, {"controller": "pd"}), len(s.slave_seq)
     assert wait_for(lambda: reported(s, "master") == "pd" and reported(s, "slave") == "pd", 15), \
         f"reported after the switch: master {reported(s, 'master')}, slave {reported(s, 'slave')}"
-    pd_track = tracks_after(s, t_pd, 4.0)
+    pd_track = tracks_after(s, k_pd, 4.0)
     seq_after = peek_header(s.slave_stream.since(t_pd)[0][1]).seq
     assert seq_after > seq_before  # the restarted slave numbers on: receivers keep "newest wins"
     assert newest(s, "master")["counters"]["resets"] == 1 and newest(s, "slave")["counters"]["resets"] == 1
@@ -262,30 +271,21 @@ def test_services_switch_controller_and_refuse_a_bad_one(stack: Callable[..., St
         assert any("controller = 'kalman'" in line for line in s.log_lines(n)), f"{n} did not log the refusal"
 
     # pd -> ismc: back to the paper's law, tracking as before.
-    t_ismc = switch(s, {"controller": "ismc"})
+    switch(s, {"controller": "ismc"})
+    k_ismc = len(s.slave_seq)
     assert wait_for(lambda: reported(s, "master") == "ismc" and reported(s, "slave") == "ismc", 15)
-    ismc_track = tracks_after(s, t_ismc, 4.0)
+    ismc_track = tracks_after(s, k_ismc, 4.0)
     lines.append(f"ismc: tracking nrmse "
                  f"{ismc_track['tracking_nrmse']:.4f}, max error {ismc_track['tracking_max_error']:.4f} rad")
     for n in ("master", "slave"):
         assert s.procs[n].poll() is None, f"{n} died: {s.log_lines(n)[-5:]}"
 
-    level, why = conditions([windows_between(s.stats, n, t_pd, time.time()) for n in ("master", "slave")])
-    print(f"\n{why}\n" + "\n".join(lines))
-    # Whatever the load: the slave tracks the new master's stream (tracks_after: not holding) with
-    # finite errors.
-    assert np.isfinite(pd_track["tracking_nrmse"]) and np.isfinite(ismc_track["tracking_nrmse"])
-    if level == "overloaded":
-        pytest.skip(f"tracking not judged, {why}")
-    # In process, paper-2dof-sine at T = 0.25 s: nrmse pd 0.17, ismc 0.007 (teleop experiment). Real
-    # time on a shared machine adds error (see tests/test_services.py), and each run here starts from
-    # rest into a sine already under way; the bounds say "tracks", not "as well as in process".
-    assert pd_track["tracking_nrmse"] < (0.4 if level == "quiet" else 0.6), lines[1]
-    # Measured loaded (load 30-40 on 2 cores, ~20 % overruns): ismc 0.018 before any switch, 0.022-0.096
-    # after the switch back (the load comes in bursts), pd 0.26-0.37.
-    assert ismc_track["tracking_nrmse"] < (0.1 if level == "quiet" else 0.2), lines[2]
-    if level == "quiet":  # as well as before the switches, give or take the machine
-        assert ismc_track["tracking_nrmse"] < max(3.0 * before["tracking_nrmse"], 0.05), "\n".join(lines)
+    print("\n" + "\n".join(lines))
+    # In process, paper-2dof-sine at T = 0.25 s: nrmse pd 0.17, ismc 0.007 (teleop experiment). Each
+    # switch here restarts both sites from rest into a sine already under way (at whichever step the
+    # switch landed), so the bounds say "tracks", not "as in process".
+    assert pd_track["tracking_nrmse"] < 0.4, lines[1]
+    assert ismc_track["tracking_nrmse"] < max(3.0 * before["tracking_nrmse"], 0.05), "\n".join(lines)
 
 
 # --- slow: the page's dropdown, over viser's websocket ----------------------------------------
@@ -294,8 +294,6 @@ def test_services_switch_controller_and_refuse_a_bad_one(stack: Callable[..., St
 def test_page_dropdown_switches_both_sites(tmp_path: Path) -> None:
     """Pick ``pd`` in the page's Controller dropdown and Apply: both services report it, and so does
     the page; an unknown kind is refused in the page and nothing is sent."""
-    from tests.test_web import Stack as WebStack
-    from tests.test_web import step, zconf
     from tests.viser_client import ViserClient
 
     keys = Keys("teleop")
@@ -358,13 +356,13 @@ def test_page_dropdown_switches_both_sites(tmp_path: Path) -> None:
         web.stop()
 
 
-def test_web_record_names_the_controller_the_sites_run(sessions, scenario, tmp_path: Path) -> None:  # noqa: ANN001
+def test_web_record_names_the_controller_the_sites_run(web_sessions, scenario, tmp_path: Path) -> None:  # noqa: ANN001
     """After a switch, the record button's metadata says what runs (pd), not the start-up scenario's law."""
     from mcap.reader import make_reader
 
     from web.record import WebRecorder
 
-    page, _ = sessions
+    page, _ = web_sessions
     rec = WebRecorder(page, Keys("teleop"), tmp_path, scenario, running=lambda: "pd")
     ok, _text = rec.toggle()
     assert ok

@@ -8,7 +8,7 @@ import viser
 
 from shared import robots
 from tests.conftest import robot_data_dir
-from tests.test_services import free_port
+from tests.harness.net import free_port
 from web.scene import RobotView
 
 

@@ -39,9 +39,10 @@ STATS_TOPIC = "/record/stats"
 UNDECODABLE_TOPIC = "/record/undecodable"
 ALIVE_TOPIC = "/alive"
 
-# Never recorded: the recorder's own stop key, and a replay's clock and control (recording a
-# replayed run keeps its streams, not the player's controls).
-_SKIP_PREFIXES = ("record/", "replay/")
+# Never recorded: the recorder's own stop key and stats, a replay's clock and control (recording a
+# replayed run keeps its streams, not the player's controls), and the lockstep clock's steps (their
+# inputs are the link streams' messages, recorded as such).
+_SKIP_PREFIXES = ("record/", "replay/", "clock/")
 
 
 @dataclass
@@ -227,7 +228,11 @@ class LiveRecorder:
         now = time.time()
         ns = int(now * 1e9)
         d = {"t": now, "elapsed_s": now - self.t_start, "queued": len(self._q), **self.stats.as_dict()}
-        self.writer.write(STATS_TOPIC, json_encode(d), log_time_ns=ns, publish_time_ns=ns)
+        payload = json_encode(d)
+        self.writer.write(STATS_TOPIC, payload, log_time_ns=ns, publish_time_ns=ns)
+        # Also on the bus (not recorded: record/ keys are skipped), for whoever waits for the record
+        # to hold a run (teleop demo --lockstep --record).
+        self.session.put(self.keys.stats("record"), payload)
 
 
 def _json_time(obj: dict[str, Any]) -> float | None:

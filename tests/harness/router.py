@@ -14,21 +14,22 @@ from tests.harness import procs
 from tests.harness.net import free_port, wait_for
 
 
-def peer_config(endpoint: str) -> zenoh.Config:
+def peer_config(endpoint: str, mode: str = "peer") -> zenoh.Config:
+    """A session of ``mode`` connecting to ``endpoint`` only (no multicast scouting)."""
     conf = zenoh.Config()
-    for key, value in (("mode", '"peer"'), ("connect/endpoints", json.dumps([endpoint])),
+    for key, value in (("mode", json.dumps(mode)), ("connect/endpoints", json.dumps([endpoint])),
                        ("scouting/multicast/enabled", "false")):
         conf.insert_json5(key, value)
     return conf
 
 
-def open_session(endpoint: str, timeout: float = 30.0) -> zenoh.Session:
-    """A peer session connected to ``endpoint``, retried while the router starts."""
+def open_session(endpoint: str, timeout: float = 30.0, mode: str = "peer") -> zenoh.Session:
+    """A session connected to ``endpoint``, retried while the router starts."""
     box: list[zenoh.Session] = []
 
     def attempt() -> bool:
         try:
-            box.append(zenoh.open(peer_config(endpoint)))
+            box.append(zenoh.open(peer_config(endpoint, mode)))
             return True
         except zenoh.ZError:
             return False

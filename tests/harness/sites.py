@@ -1,0 +1,232 @@
+"""Two sites and the proxy between them, seen from inside each site (compose containers, network
+namespaces): a small Zenoh probe run there, and the checks a two-site deployment must pass.
+
+The sites run on the lockstep clock, so every check is exact: the delay in steps, every step once,
+the messages equal to the in-process experiment's, the watchdog's hold by its rule.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import subprocess
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import msgspec
+import numpy as np
+import pytest
+
+from shared.messages import MasterState, SlaveState
+from shared.scenario import load
+from shared.teleop import build
+from shared.transport.codec import encode
+from shared.transport.keys import Keys
+
+K = Keys("teleop")
+DELAY = 0.25
+SCENARIO = "paper-2dof-sine"
+DT = 1e-3
+
+
+# A Zenoh client small enough to pass as `python3 -c` into a container or a network namespace.
+# argv[1] is a JSON spec: "tcp" [[host, port]] to try to connect to (before Zenoh), "connect" one
+# router endpoint, "get" [[selector, payload]], "sub" [keys] collected for "seconds", "alive" a
+# liveliness key expression. Prints one JSON object; payloads come back base64-encoded.
+PROBE = r"""
+import base64, json, socket, sys, time
+spec = json.loads(sys.argv[1])
+out = {"tcp": [], "get": [], "samples": {}, "alive": []}
+for host, port in spec.get("tcp", []):
+    try:
+        socket.create_connection((host, port), timeout=2).close()
+        out["tcp"].append([host, port, "open"])
+    except OSError as e:
+        out["tcp"].append([host, port, type(e).__name__])
+if spec.get("connect"):
+    import zenoh
+    c = zenoh.Config()
+    for k, v in (("mode", '"client"'), ("connect/endpoints", json.dumps([spec["connect"]])),
+                 ("scouting/multicast/enabled", "false"), ("scouting/gossip/enabled", "false")):
+        c.insert_json5(k, v)
+    with zenoh.open(c) as s:
+        for sel, payload in spec.get("get", []):
+            replies = []
+            for r in s.get(sel, payload=payload, timeout=3):
+                ok = r.ok is not None
+                replies.append([ok, (r.ok if ok else r.err).payload.to_string()])
+            out["get"].append(replies)
+        got = {k: [] for k in spec.get("sub", [])}
+        subs = [s.declare_subscriber(k, lambda x, l=l: l.append((time.time(), x.payload.to_bytes())))
+                for k, l in got.items()]
+        time.sleep(spec.get("seconds", 0))
+        for sub in subs:
+            sub.undeclare()
+        if spec.get("alive"):
+            out["alive"] = [str(r.ok.key_expr) for r in s.liveliness().get(spec["alive"], timeout=2)
+                            if r.ok is not None]
+    out["samples"] = {k: [[t, base64.b64encode(p).decode()] for t, p in v] for k, v in got.items()}
+print(json.dumps(out))
+"""
+
+
+@dataclass
+class Probe:
+    """What one PROBE run saw: TCP results, query replies, samples (arrival time, bytes), alive keys."""
+
+    tcp: list[tuple[str, int, str]]
+    get: list[list[tuple[bool, str]]]
+    samples: dict[str, list[tuple[float, bytes]]]
+    alive: list[str] = field(default_factory=list)
+
+    @classmethod
+    def parse(cls, stdout: str) -> Probe:
+        d = json.loads(stdout.strip().splitlines()[-1])
+        samples = {k: [(t, base64.b64decode(p)) for t, p in v] for k, v in d["samples"].items()}
+        return cls([tuple(x) for x in d["tcp"]], [[tuple(r) for r in g] for g in d["get"]], samples, d["alive"])
+
+    def json(self, key: str) -> list[dict]:
+        return [json.loads(p) for _, p in self.samples.get(key, [])]
+
+    def states(self, key: str, cls: type[msgspec.Struct]) -> list[tuple[float, msgspec.Struct]]:
+        dec = msgspec.msgpack.Decoder(cls)
+        return [(t, dec.decode(p)) for t, p in self.samples.get(key, [])]
+
+
+# A site runner: (argv of the probe's python, spec) -> Popen; compose and netns differ only there.
+Runner = Callable[[dict], subprocess.Popen]
+
+
+def start_probe(argv_prefix: list[str], spec: dict, env: dict[str, str] | None = None) -> subprocess.Popen:
+    # stdin closed: an exec that inherits an open stdin may wait on it forever.
+    return subprocess.Popen([*argv_prefix, "-c", PROBE, json.dumps(spec)], stdin=subprocess.DEVNULL,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+
+
+def finish(proc: subprocess.Popen, timeout: float = 180) -> Probe:
+    out, err = proc.communicate(timeout=timeout)
+    assert proc.returncode == 0, f"probe failed ({proc.returncode}):\n{err[-3000:]}\n{out[-1000:]}"
+    return Probe.parse(out)
+
+
+def probe(run: Runner, spec: dict) -> Probe:
+    return finish(run(spec))
+
+
+def ms(a: np.ndarray | list[float]) -> str:
+    a = np.asarray(a)
+    return f"p50 {np.median(a):.2f} p99 {np.percentile(a, 99):.2f} min {a.min():.2f} max {a.max():.2f} ms"
+
+
+# ---------------------------------------------------------------------------------------------
+# The checks: what a deployment across two sites must show.
+
+
+def sample_sites(master_run: Runner, slave_run: Runner, master_ep: str, slave_ep: str,
+                 seconds: float = 3.0) -> tuple[Probe, Probe]:
+    """Sample both sites at once (so the master's states and the slave's echoes overlap)."""
+    pm = master_run({"connect": master_ep, "seconds": seconds,
+                     "sub": [K.stats("netem"), K.master_state, K.link_slave_state]})
+    ps = slave_run({"connect": slave_ep, "seconds": seconds, "sub": [K.link_master_state, K.slave_state]})
+    return finish(pm), finish(ps)
+
+
+def contiguous(seqs: list[int]) -> bool:
+    return bool(seqs) and seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+
+
+def check_lockstep_run(m: Probe, s: Probe, delay: float = DELAY, scenario: str = SCENARIO) -> dict[str, float]:
+    """What each site saw of the run, exactly: every step once, each site acting on the other's
+    message of exactly ``delay`` earlier, the proxy holding each message ``delay`` of simulated
+    time and dropping none, and every message equal to the in-process experiment's, bit for bit."""
+    d = round(delay / DT)
+    streams = {key: probe_.samples.get(key, []) for probe_, key in
+               ((m, K.master_state), (m, K.link_slave_state), (s, K.slave_state), (s, K.link_master_state))}
+    seqs = {key: [msgspec.msgpack.decode(p, type=list)[1] for _, p in got] for key, got in streams.items()}
+    for key, seq in seqs.items():
+        assert len(seq) > 200 and contiguous(seq), f"{key}: {len(seq)} samples, not one per step"
+    master = dict(zip(seqs[K.master_state], (p for _, p in streams[K.master_state]), strict=True))
+    slave = dict(zip(seqs[K.slave_state], (p for _, p in streams[K.slave_state]), strict=True))
+    for key, dec in ((K.master_state, msgspec.msgpack.Decoder(MasterState)),
+                     (K.slave_state, msgspec.msgpack.Decoder(SlaveState))):
+        for _, p in streams[key]:
+            x = dec.decode(p)
+            assert x.echo_seq == (x.seq - d if x.seq >= d else -1) and x.t_send == x.seq * DT, (key, x.seq)
+    # The proxy: its hold is simulated time, exactly the delay; nothing dropped.
+    windows = [w for w in m.json(K.stats("netem")) if w["master/state"]["window_released"]]
+    assert windows and windows[-1]["clock"]["kind"] == "lockstep", m.json(K.stats("netem"))[-1:]
+    for name in ("master/state", "slave/state"):
+        w = windows[-1][name]
+        assert w["dropped"] == 0 and w["hold_ms"]["max"] == pytest.approx(delay * 1e3, abs=1e-6), w
+    # The run itself: what the in-process loop computes, step for step.
+    loop, last = build(load(scenario, {"channel.delay": delay})), max(max(master), max(slave))
+    bad = []
+    for k in range(last + 1):
+        mm, ss = loop.step(k * DT)
+        if (k in master and master[k] != encode(mm)) or (k in slave and slave[k] != encode(ss)):
+            bad.append(k)
+    print(f"sampled steps {min(slave)}-{max(slave)} of the slave, {min(master)}-{max(master)} of the master; "
+          f"{len(bad)} differ from the in-process run")
+    assert not bad, f"steps differing from the in-process run: {bad[:10]}"
+    return {"steps_sampled": float(len(slave)), "last_step": float(last)}
+
+
+def check_runtime_delay(master_run: Runner, master_ep: str, new_delay: float) -> None:
+    """Set the delay through the proxy's queryable; the proxy then holds messages for it exactly."""
+    p = probe(master_run, {"connect": master_ep, "get": [[K.netem_config, json.dumps({"delay": new_delay})]]})
+    assert len(p.get[0]) == 1 and p.get[0][0][0], p.get
+    assert json.loads(p.get[0][0][1])["delay"] == pytest.approx(new_delay)
+    # Messages held at the old delay drain first (order is kept): wait until a whole window holds
+    # only messages sent after the change.
+    end = time.monotonic() + 120
+    while time.monotonic() < end:
+        p = probe(master_run, {"connect": master_ep, "seconds": 2.2, "sub": [K.stats("netem")]})
+        last = p.json(K.stats("netem"))[-1]
+        hold = last["master/state"]["hold_ms"]
+        if hold["p50"] is not None and hold["max"] == pytest.approx(new_delay * 1e3, abs=1e-6) and \
+                hold["p50"] == pytest.approx(new_delay * 1e3, abs=1e-6):
+            print(f"after setting delay {new_delay}: settings {last['settings']}, hold {hold}")
+            assert last["settings"]["delay"] == pytest.approx(new_delay)
+            return
+    raise AssertionError(f"the proxy never held for exactly {new_delay} s: {last['master/state']}")
+
+
+def check_link_cut(master_run: Runner, slave_run: Runner, master_ep: str, slave_ep: str) -> None:
+    """With the proxy gone, nothing crosses between the sites, and on the lockstep clock nothing
+    steps: the sites stay up, waiting for it."""
+    time.sleep(0.5)  # the step under way when it went completes or is lost with it
+    pm = master_run({"connect": master_ep, "seconds": 1.5, "sub": [K.link_slave_state, K.master_state],
+                     "alive": K.all_alive})
+    ps = slave_run({"connect": slave_ep, "seconds": 1.5, "sub": [K.link_master_state, K.slave_state],
+                    "alive": K.all_alive})
+    m, s = finish(pm), finish(ps)
+    print(f"link cut: alive at master site {sorted(m.alive)}, at slave site {sorted(s.alive)}")
+    assert not m.samples[K.link_slave_state], "slave states reach the master site without the proxy"
+    assert not s.samples[K.link_master_state], "master states reach the slave site without the proxy"
+    assert not m.samples[K.master_state] and not s.samples[K.slave_state], "a site steps without the clock"
+    assert K.alive("netem") not in m.alive + s.alive
+    assert K.alive("master") in m.alive and K.alive("slave") in s.alive
+    assert K.alive("master") not in s.alive and K.alive("slave") not in m.alive
+
+
+def wait_resumed(slave_run: Runner, slave_ep: str, timeout: float = 120) -> float:
+    """Until the slave steps again and tracks (out of its hold); returns the seconds it took."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        s = probe(slave_run, {"connect": slave_ep, "seconds": 0.5, "sub": [K.slave_state]})
+        states = [msg for _, msg in s.states(K.slave_state, SlaveState)]
+        if states and not states[-1].hold:
+            return time.monotonic() - t0
+    raise AssertionError(f"slave still on hold {timeout} s after the proxy came back")
+
+
+def check_unreachable(p: Probe, open_: list[tuple[str, int]], closed: list[tuple[str, int]]) -> None:
+    result = {(h, port): r for h, port, r in p.tcp}
+    print(f"tcp from the site: {result}")
+    for target in open_:
+        assert result[target] == "open", f"{target} should be reachable: {result[target]}"
+    for target in closed:
+        assert result[target] != "open", f"{target} is reachable from the other site"
+
+
