@@ -105,13 +105,15 @@ class ProxyClock:
         self.other = 0  # forwarded payloads that were not the awaited state (another seq, another sender)
         self.undecodable = 0
         self._last: dict[str, bytes | None] = dict.fromkeys(SITES)
+        self._stepped = time.monotonic()  # when the last step completed (wall clock)
         self.done = threading.Event()
         self._inbox = {"master": Inbox(session, keys.master_state), "slave": Inbox(session, keys.slave_state)}
         self._pub = {s: step_publisher(session, keys.step(s)) for s in SITES}
 
     def status(self) -> dict:
         return {"kind": "lockstep", "dt": self.dt, "step": self.k, "steps": self.steps,
-                "waiting_for": self.waiting_for, "resends": self.resends, "repeats": self.repeats, "other": self.other,
+                "waiting_for": self.waiting_for, "waiting_s": round(time.monotonic() - self._stepped, 3),
+                "resends": self.resends, "repeats": self.repeats, "other": self.other,
                 "undecodable": self.undecodable, "done": self.done.is_set()}
 
     def run(self, stop: threading.Event) -> None:
@@ -140,6 +142,7 @@ class ProxyClock:
             for payload in s:
                 self.up.push(t, payload)
             self.k = k = k + 1
+            self._stepped = time.monotonic()
         if not stop.is_set():
             self.done.set()
             log.info("lockstep: %d steps done (%.3f s simulated)", k, k * self.dt)

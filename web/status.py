@@ -104,6 +104,21 @@ def _rate(c: StreamCounter) -> str:
     return f"{r:.0f}/s" if math.isfinite(r) else "–"
 
 
+def clock_text(netem: tuple[float, dict] | None) -> str:
+    """What clock the run is on, from the proxy's stats: real time, or the lockstep step it is at."""
+    clock = (netem[1].get("clock") if netem is not None else None) or {}
+    if clock.get("kind") != "lockstep":
+        return "real time (each site ticks on its host's clock)" if netem is not None else "unknown (no proxy stats)"
+    step, dt = int(clock.get("step", 0)), float(clock.get("dt", 0.001))
+    text = f"lockstep: step {step} (t = {step * dt:.3f} s simulated)"
+    if clock.get("done"):
+        return text + ", done"
+    waiting = float(clock.get("waiting_s") or 0.0)
+    if clock.get("waiting_for") and waiting >= 1.0:  # a step's own wait is a millisecond: this is a stall
+        return text + f", **waiting {waiting:.0f} s for the {clock['waiting_for']}**"
+    return text
+
+
 def status_markdown(bus: Bus, master: MasterState | None, slave: SlaveState | None, t_master: float,
                     t_slave: float, now: float | None = None) -> str:
     """The whole status panel as markdown."""
@@ -127,6 +142,7 @@ def status_markdown(bus: Bus, master: MasterState | None, slave: SlaveState | No
     lines += [f"**Slave watchdog:** {watchdog}{observer}", "",
               f"**Controller** (as each site reports): {controller_text(running(bus, now))}", ""]
 
+    lines += [f"**Clock:** {clock_text(bus.stats('netem'))}", ""]
     d = delays(bus, master, slave)
     lines += ["**Delay, one way**", "",
               "| | master → slave | slave → master |", "|---|---|---|",
