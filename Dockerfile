@@ -10,56 +10,52 @@
 # Builds with the classic builder too (no BuildKit-only syntax), as docker-compose v1 uses it.
 # One stage, not two: copying the virtual environment between stages doubles the slowest part of
 # the build on storage drivers like fuse-overlayfs (tens of thousands of small files); the wheel
-# layer this leaves in the image is a few large files.
+# layer this leaves in the image is a few large files. Without an argument the image prints
+# `teleop`'s usage.
 
 ARG BASE_IMAGE=python:3.11-slim
 FROM ${BASE_IMAGE}
-ENV PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_NO_CACHE_DIR=1
+# Seven steps: on storage drivers like fuse-overlayfs every step commits a layer over what is
+# already there, ~12 s each (measured: 20 steps took 4.5 min, most of it commits). So one COPY of
+# what the image needs (.dockerignore lists it: the packages, pyproject.toml, README.md and the
+# wheel folder) and one RUN that installs, checks and warms up.
+ENV PIP_DISABLE_PIP_VERSION_CHECK=1 PIP_NO_CACHE_DIR=1 \
+    PATH=/opt/venv/bin:$PATH \
+    PYTHONUNBUFFERED=1 \
+    MPLBACKEND=Agg \
+    MPLCONFIGDIR=/home/teleop/.cache/matplotlib \
+    NUMBA_CACHE_DIR=/home/teleop/.cache/numba
+COPY . /src/
 # libgomp1, libquadmath0: runtime libraries Pinocchio's and Boost's wheels link against without
-# bundling them. The local base has them already; python:3.11-slim gets them from apt.
-# A fixed uid, so that files written to bind mounts have a predictable owner.
+# bundling them; the local base has them already, python:3.11-slim gets them from apt. A fixed uid,
+# so that files written to bind mounts have a predictable owner. A regular (not editable) install:
+# the image must not depend on /src. With wheels, nothing may come from the index (a dependency
+# missing from the folder fails here, by name). Then, as the user that runs them: fail the build,
+# not the first start, if a service cannot even be imported (a missing library), and compile the
+# JIT kernels once (a site's step), so that no container start pays for it; a failed warm-up only
+# costs that time later.
 RUN set -eu; \
     if ! ldconfig -p | grep -q libgomp.so.1 || ! ldconfig -p | grep -q libquadmath.so.0; then \
         apt-get update; apt-get install -y --no-install-recommends libgomp1 libquadmath0; \
         rm -rf /var/lib/apt/lists/*; \
     fi; \
     useradd --create-home --uid 10001 --user-group teleop; \
-    python3 -m venv /opt/venv
-COPY docker/wheels/ /wheels/
-# Dependencies first, in their own layer, from the list the wheel folder was made for: it stays
-# cached while only the code or other parts of pyproject.toml change. (Without wheels, the
-# dependencies come from the index with the project, below.)
-RUN if [ -s /wheels/.requirements.txt ]; then \
-        /opt/venv/bin/pip install --no-index --find-links /wheels -r /wheels/.requirements.txt; \
-    fi
-COPY pyproject.toml README.md /src/
-COPY shared /src/shared
-COPY master_app /src/master_app
-COPY slave_app /src/slave_app
-COPY netem /src/netem
-COPY web /src/web
-# A regular (not editable) install: the image must not depend on /src. With wheels, nothing may
-# come from the index (a dependency missing from the folder fails here, by name).
-RUN set -eu; \
-    if ls /wheels/*.whl >/dev/null 2>&1; then \
-        /opt/venv/bin/pip install --no-index --find-links /wheels --no-build-isolation /src; \
+    python3 -m venv /opt/venv; \
+    wheels=/src/docker/wheels; \
+    if ls "$wheels"/*.whl >/dev/null 2>&1; then \
+        /opt/venv/bin/pip install --no-index --find-links "$wheels" -r "$wheels/.requirements.txt"; \
+        /opt/venv/bin/pip install --no-index --find-links "$wheels" --no-build-isolation /src; \
     else \
         /opt/venv/bin/pip install /src; \
     fi; \
-    rm -rf /src
-ENV PATH=/opt/venv/bin:$PATH \
-    PYTHONUNBUFFERED=1 \
-    MPLBACKEND=Agg \
-    MPLCONFIGDIR=/home/teleop/.cache/matplotlib \
-    NUMBA_CACHE_DIR=/home/teleop/.cache/numba
+    rm -rf /src; \
+    cd /home/teleop; \
+    as_teleop() { setpriv --reuid=teleop --regid=teleop --init-groups env HOME=/home/teleop "$@"; }; \
+    as_teleop python3 -c "import pinocchio, zenoh, shared.teleop, shared.transport.router, master_app.service, \
+slave_app.service, netem.service"; \
+    as_teleop python3 -c "from shared.scenario import load; from shared.teleop import build; \
+sc = load('paper-2dof-sine'); loop = build(sc); [loop.step(k * sc.dt) for k in range(100)]" \
+    || echo "warm-up run failed: kernels will be compiled at first start"
 USER teleop
 WORKDIR /home/teleop
-# Fail the build, not the first start, if a service cannot even be imported (a missing library).
-RUN python3 -c "import pinocchio, zenoh, shared.teleop, shared.transport.router, master_app.service, \
-slave_app.service, netem.service"
-# Compile the JIT kernels once, at build time, as the user that runs them: otherwise every
-# container start pays for it. A failure here only costs that time later.
-RUN teleop experiment --scenario paper-2dof-sine --duration 0.05 --no-progress --out /tmp/warmup >/dev/null \
-    || echo "warm-up run failed: kernels will be compiled at first start"; rm -rf /tmp/warmup
 ENTRYPOINT ["teleop"]
-CMD ["--help"]

@@ -260,3 +260,14 @@ def test_router_process_routes_and_stops_cleanly() -> None:
             proc.kill()
             proc.wait()
         proc.stdout.close()
+
+
+def test_services_import_neither_plotting_nor_progress_bars() -> None:
+    """A 1 kHz service loads what it runs: its flags come from shared.scenario_flags, not the experiment."""
+    import subprocess
+    import sys
+
+    code = ("import sys, master_app.service, slave_app.service, netem.service, shared.transport.router; "
+            "print(sorted(m for m in ('matplotlib', 'tqdm', 'viser') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.strip() == "[]", out.stdout
