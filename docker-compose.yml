@@ -105,7 +105,8 @@ services:
     <<: *image
     command: [netem, -m, peer, -e, "tcp/router_m:7447", -e, "tcp/router_s:7447",
               --cfg, "scouting/gossip/enabled:false", --prefix, "${TELEOP_PREFIX:-teleop}",
-              --jitter, "${TELEOP_JITTER:-0}", --loss, "${TELEOP_LOSS:-0}"]
+              --jitter, "${TELEOP_JITTER:-0}", --loss, "${TELEOP_LOSS:-0}",
+              --scenario, "${TELEOP_SCENARIO:-paper-2dof-sine}"]   # the run's seed and dt, as the sites
     environment:
       TELEOP_DELAY: "${TELEOP_DELAY:-0.25}"   # one way, both directions; the paper's T
       TELEOP_CLOCK: "${TELEOP_CLOCK:-realtime}"

@@ -245,16 +245,35 @@ def _env_delay() -> float:
         raise ValueError(f"TELEOP_DELAY={value!r} is not a number of seconds") from None
 
 
+def _run_defaults(args: argparse.Namespace) -> tuple[int, float]:
+    """The run's seed and the step's dt: the flags, else the --scenario's, else 0 and 1 ms."""
+    seed, dt = 0, 0.001
+    if args.scenario is not None:
+        from shared.scenario import ScenarioError, load  # only then: the proxy needs no scenario otherwise
+
+        try:
+            sc = load(args.scenario)
+        except ScenarioError as exc:
+            raise ValueError(str(exc)) from None
+        seed, dt = sc.seed, sc.dt
+    return (seed if args.seed is None else args.seed), (dt if args.dt is None else args.dt)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="teleop netem", description=__doc__.splitlines()[0])
     parser.add_argument("--delay", type=float, default=None, help="one-way delay in s (env TELEOP_DELAY; 0)")
     parser.add_argument("--jitter", type=float, default=0.0, help="extra uniform delay in [0, jitter] s")
     parser.add_argument("--loss", type=float, default=0.0, help="drop probability in [0, 1]")
-    parser.add_argument("--seed", type=int, default=0,
+    parser.add_argument("--seed", type=int, default=None,
                         help="the run's seed: each direction draws its jitter and loss from its own stream of it, "
-                             "as the in-process experiment with that scenario seed does")
+                             "as the in-process experiment with that scenario seed does (default: the "
+                             "--scenario's, else 0)")
     add_clock_argument(parser)
-    parser.add_argument("--dt", type=float, default=0.001, help="lockstep: the step's period in s (the scenario's dt)")
+    parser.add_argument("--dt", type=float, default=None,
+                        help="lockstep: the step's period in s (default: the --scenario's, else 0.001)")
+    parser.add_argument("--scenario", default=None,
+                        help="the sites' scenario (built-in name or TOML): its seed and dt are the defaults of "
+                             "--seed and --dt, so that a lockstep run draws and steps as the experiment does")
     parser.add_argument("--duration", type=float, default=None,
                         help="lockstep: stop stepping after this many simulated seconds (default: never)")
     parser.add_argument("--wait-for", metavar="NAME", action="append", default=[],
@@ -264,8 +283,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s netem %(levelname)s %(message)s")
     try:
+        seed, dt = _run_defaults(args)
+        args.dt = dt
         delay = _env_delay() if args.delay is None else args.delay
-        params = ChannelParams(delay=delay, jitter=args.jitter, loss=args.loss, seed=args.seed)
+        params = ChannelParams(delay=delay, jitter=args.jitter, loss=args.loss, seed=seed)
         conf = config_from_args(args)
         clock = clock_from(args)
         if not (args.dt > 0 and math.isfinite(args.dt)):

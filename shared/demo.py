@@ -306,14 +306,14 @@ def run_lockstep(args: argparse.Namespace, scenario: Scenario, session: zenoh.Se
             say("demo", f"step {done}" + (f" of {steps}" if steps else ""))
         if steps is not None and done >= steps:
             wall = time.monotonic() - t0
+            if args.record:
+                wait_recorded(stats, steps, stop)
             token.undeclare()
             for sub in subs:
                 sub.undeclare()
             # Imported here: only this summary needs the experiment's metrics (and their plotting imports).
             from shared.experiment import jsonable, run_metrics, summary_line
 
-            if args.record:
-                wait_recorded(stats, steps, stop)
             m = run_metrics(scenario, lockstep_series(streams["master"].messages()[:steps],
                                                       streams["slave"].messages()[:steps], scenario.dt),
                             scenario.duration / wall)

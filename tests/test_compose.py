@@ -8,8 +8,9 @@ name, and checks from inside each site, with a small Zenoh client run in the sit
 
 * netem is the only container on both site networks, and neither site can open a TCP connection
   to the other site's router;
-* every step of both sites is published once; each site acts on the other's message of exactly T
-  earlier; every message equals the in-process experiment's, bit for bit;
+* every step of both sites is published once; with 20 ms jitter and 5 % loss on the channel, each
+  site acts on a message of the other's at least T old; every message equals the in-process
+  experiment's with that channel, bit for bit;
 * the delay changes at run time through the proxy's queryable (then it holds exactly the new T);
 * with netem stopped, nothing crosses and nothing steps; restarted, the run goes on.
 
@@ -50,6 +51,10 @@ ROOT = Path(__file__).resolve().parents[1]
 OFFICIAL_BASE = "python:3.11-slim"
 LOCAL_BASE = "teleop-base:bookworm"
 IMAGE_REPO = "teleop-lab"
+# The channel of the compose run: jittered and lossy, drawn by the proxy from the scenario's seed
+# (its --scenario), so that the run is still the in-process experiment's, bit for bit. The network
+# namespaces' run (tests/test_netns.py) keeps a constant delay: the two cover both.
+JITTER, LOSS = 0.02, 0.05
 
 
 # ---------------------------------------------------------------------------------------------
@@ -198,8 +203,9 @@ def stack() -> Iterator[Stack]:
     t_build = time.monotonic() - t0
     project = f"teleop-test-{os.getpid()}-{int(time.time()) % 100000}"
     env = {**os.environ, "COMPOSE_PROJECT_NAME": project, "TELEOP_IMAGE": image, "TELEOP_DELAY": str(DELAY),
-           "TELEOP_WEB_PORT": str(free_port()), "TELEOP_SCENARIO": "paper-2dof-sine", "TELEOP_CLOCK": "lockstep"}
-    for var in ("TELEOP_PREFIX", "TELEOP_JITTER", "TELEOP_LOSS", "ZENOH_CONFIG"):
+           "TELEOP_WEB_PORT": str(free_port()), "TELEOP_SCENARIO": "paper-2dof-sine", "TELEOP_CLOCK": "lockstep",
+           "TELEOP_JITTER": str(JITTER), "TELEOP_LOSS": str(LOSS)}
+    for var in ("TELEOP_PREFIX", "ZENOH_CONFIG"):
         env.pop(var, None)
     services = ["router_m", "router_s", "master", "slave", "netem"]
     if (ROOT / "web" / "app.py").exists():
@@ -243,13 +249,13 @@ def test_compose_two_sites_through_netem(stack: Stack) -> None:
         check_unreachable(finish(proc), [own], [other])
     wait_resumed(stack.runner("slave"), s_ep)  # the link is up end to end: the slave left its start-up hold
     m, s = sample_sites(stack.runner("master"), stack.runner("slave"), m_ep, s_ep)
-    report = check_lockstep_run(m, s)
+    report = check_lockstep_run(m, s, DELAY, JITTER, LOSS)
     if "web" in stack.services:
         import urllib.request
 
         with urllib.request.urlopen(f"http://127.0.0.1:{stack.env['TELEOP_WEB_PORT']}/", timeout=10) as r:
             assert r.status == 200
-    check_runtime_delay(stack.runner("master"), m_ep, 0.1)
+    check_runtime_delay(stack.runner("master"), m_ep, 0.1, JITTER)
     stack("stop", "--timeout", "10", "netem")
     check_link_cut(stack.runner("master"), stack.runner("slave"), m_ep, s_ep)
     stack("start", "netem")

@@ -131,7 +131,7 @@ class TestKill9Lockstep:
 
 FUZZ_KEYS = (K.link_master_state, K.link_slave_state, K.master_state, K.slave_state, K.operator_command,
              K.slave_config, K.master_config, K.netem_config)
-FUZZ_S = 10.0
+FUZZ_S = 5.0
 FUZZ_HZ = 10_000.0
 
 

@@ -24,6 +24,7 @@ from mcap.reader import NonSeekingReader, make_reader
 
 from shared.experiment import run, write
 from shared.messages import MasterState
+from shared.record.experiment_record import write_experiment_record
 from shared.record.mcap_reader import read_record
 from shared.record.mcap_writer import RecordWriter
 from shared.record.report import write_report
@@ -204,11 +205,10 @@ def test_lockstep_record_holds_every_message_of_the_experiments_record(tmp_path:
                            "--duration", "1.5", "--record", str(tmp_path / "live.mcap")],
                           cwd=ROOT, capture_output=True, text=True, timeout=240)
     assert demo.returncode == 0, demo.stdout[-3000:]
-    exp = subprocess.run([sys.executable, "-m", "shared.cli", "experiment", "--scenario", "paper-2dof-sine",
-                          "--duration", "1.5", "--out", str(tmp_path / "exp"), "--no-progress"],
-                         cwd=ROOT, capture_output=True, text=True, timeout=240)
-    assert exp.returncode == 0, exp.stderr[-3000:]
-    live, offline = read_record(tmp_path / "live.mcap"), read_record(tmp_path / "exp" / "record.mcap")
+    # What `teleop experiment` writes as its record.mcap (the same functions, without the figures).
+    write_experiment_record(run(scenario=load("paper-2dof-sine", {"duration": 1.5}), keep_messages=True),
+                            tmp_path / "exp.mcap")
+    live, offline = read_record(tmp_path / "live.mcap"), read_record(tmp_path / "exp.mcap")
     assert live.finalized and not live.error and offline.finalized
     for topic in ("/master/state", "/slave/state"):
         got, want = [m.data for m in live.messages[topic]], [m.data for m in offline.messages[topic]]

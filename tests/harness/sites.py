@@ -136,44 +136,53 @@ def contiguous(seqs: list[int]) -> bool:
     return bool(seqs) and seqs == list(range(seqs[0], seqs[0] + len(seqs)))
 
 
-def check_lockstep_run(m: Probe, s: Probe, delay: float = DELAY, scenario: str = SCENARIO) -> dict[str, float]:
-    """What each site saw of the run, exactly: every step once, each site acting on the other's
-    message of exactly ``delay`` earlier, the proxy holding each message ``delay`` of simulated
-    time and dropping none, and every message equal to the in-process experiment's, bit for bit."""
+def check_lockstep_run(m: Probe, s: Probe, delay: float = DELAY, jitter: float = 0.0, loss: float = 0.0,
+                       scenario: str = SCENARIO) -> dict[str, float]:
+    """What each site saw of the run, exactly: every step once; each site acting on the other's
+    message of exactly ``delay`` earlier (with jitter or loss: never a newer one); the proxy holding
+    each message ``delay`` (to ``delay + jitter``) of simulated time, dropping none without loss; and
+    every message equal to the in-process experiment's with that channel, bit for bit."""
     d = round(delay / DT)
     streams = {key: probe_.samples.get(key, []) for probe_, key in
                ((m, K.master_state), (m, K.link_slave_state), (s, K.slave_state), (s, K.link_master_state))}
     seqs = {key: [msgspec.msgpack.decode(p, type=list)[1] for _, p in got] for key, got in streams.items()}
     for key, seq in seqs.items():
-        assert len(seq) > 200 and contiguous(seq), f"{key}: {len(seq)} samples, not one per step"
+        # The sites publish every step; the proxy's copies lack only what its loss draws dropped.
+        assert len(seq) > 200 and (contiguous(seq) if key in (K.master_state, K.slave_state) or not loss
+                                   else seq == sorted(set(seq))), f"{key}: {len(seq)} samples, not one per step"
     master = dict(zip(seqs[K.master_state], (p for _, p in streams[K.master_state]), strict=True))
     slave = dict(zip(seqs[K.slave_state], (p for _, p in streams[K.slave_state]), strict=True))
+    exact = not jitter and not loss
     for key, dec in ((K.master_state, msgspec.msgpack.Decoder(MasterState)),
                      (K.slave_state, msgspec.msgpack.Decoder(SlaveState))):
         for _, p in streams[key]:
             x = dec.decode(p)
-            assert x.echo_seq == (x.seq - d if x.seq >= d else -1) and x.t_send == x.seq * DT, (key, x.seq)
-    # The proxy: its hold is simulated time, exactly the delay; nothing dropped.
+            want = x.seq - d if x.seq >= d else -1
+            assert (x.echo_seq == want if exact else x.echo_seq <= want) and x.t_send == x.seq * DT, (key, x.seq)
+    # The proxy: its hold is simulated time, the delay (plus at most the jitter); nothing dropped
+    # without loss, something with it.
     windows = [w for w in m.json(K.stats("netem")) if w["master/state"]["window_released"]]
     assert windows and windows[-1]["clock"]["kind"] == "lockstep", m.json(K.stats("netem"))[-1:]
     for name in ("master/state", "slave/state"):
         w = windows[-1][name]
-        assert w["dropped"] == 0 and w["hold_ms"]["max"] == pytest.approx(delay * 1e3, abs=1e-6), w
+        assert delay * 1e3 - 1e-6 <= w["hold_ms"]["p50"] <= w["hold_ms"]["max"] <= (delay + jitter) * 1e3 + 1e-6, w
+        assert (w["dropped"] > 0) if loss else (w["dropped"] == 0), w
     # The run itself: what the in-process loop computes, step for step.
-    loop, last = build(load(scenario, {"channel.delay": delay})), max(max(master), max(slave))
-    bad = []
+    loop = build(load(scenario, {"channel.delay": delay, "channel.jitter": jitter, "channel.loss": loss}))
+    last, bad = max(max(master), max(slave)), []
     for k in range(last + 1):
         mm, ss = loop.step(k * DT)
         if (k in master and master[k] != encode(mm)) or (k in slave and slave[k] != encode(ss)):
             bad.append(k)
     print(f"sampled steps {min(slave)}-{max(slave)} of the slave, {min(master)}-{max(master)} of the master; "
-          f"{len(bad)} differ from the in-process run")
+          f"{len(bad)} differ from the in-process run (delay {delay} s, jitter {jitter} s, loss {loss})")
     assert not bad, f"steps differing from the in-process run: {bad[:10]}"
     return {"steps_sampled": float(len(slave)), "last_step": float(last)}
 
 
-def check_runtime_delay(master_run: Runner, master_ep: str, new_delay: float) -> None:
-    """Set the delay through the proxy's queryable; the proxy then holds messages for it exactly."""
+def check_runtime_delay(master_run: Runner, master_ep: str, new_delay: float, jitter: float = 0.0) -> None:
+    """Set the delay through the proxy's queryable; the proxy then holds messages for it exactly
+    (to it plus the jitter)."""
     p = probe(master_run, {"connect": master_ep, "get": [[K.netem_config, json.dumps({"delay": new_delay})]]})
     assert len(p.get[0]) == 1 and p.get[0][0][0], p.get
     assert json.loads(p.get[0][0][1])["delay"] == pytest.approx(new_delay)
@@ -184,8 +193,8 @@ def check_runtime_delay(master_run: Runner, master_ep: str, new_delay: float) ->
         p = probe(master_run, {"connect": master_ep, "seconds": 2.2, "sub": [K.stats("netem")]})
         last = p.json(K.stats("netem"))[-1]
         hold = last["master/state"]["hold_ms"]
-        if hold["p50"] is not None and hold["max"] == pytest.approx(new_delay * 1e3, abs=1e-6) and \
-                hold["p50"] == pytest.approx(new_delay * 1e3, abs=1e-6):
+        if hold["p50"] is not None and new_delay * 1e3 - 1e-6 <= hold["p50"] <= hold["max"] <= \
+                (new_delay + jitter) * 1e3 + 1e-6:
             print(f"after setting delay {new_delay}: settings {last['settings']}, hold {hold}")
             assert last["settings"]["delay"] == pytest.approx(new_delay)
             return
