@@ -210,7 +210,8 @@ def main(argv: list[str] | None = None) -> int:
         children += [start(n, [*conn, *clock, "--scenario", args.scenario]) for n in ("slave", "master")]
         if args.record:
             # The recorder is one more participant on the bus, the same program a remote host would run.
-            children.append(start("record", [*conn, "--out", args.record, "--scenario", args.scenario]))
+            children.append(start("record", [*conn, "-m", "client", "--out", args.record, "--scenario",
+                                             args.scenario]))
         if web:
             children.append(start("web", [*conn, "--scenario", args.scenario, "--port", str(args.web_port)],
                                   threading.Event()))
@@ -348,7 +349,9 @@ def lockstep_series(master: list[bytes], slave: list[bytes], dt: float) -> dict:
 def _open(endpoint: str, stop: threading.Event) -> zenoh.Session | None:
     """Open the demo's own session, retrying while the router starts (it may take seconds to import)."""
     conf = zenoh.Config()
-    for key, value in (("mode", '"peer"'), ("connect/endpoints", json.dumps([endpoint])),
+    # A client: what the demo receives comes through the router, never over a direct peer link that
+    # comes up mid-run (a sample in flight then can miss it, and a lockstep summary needs every step).
+    for key, value in (("mode", '"client"'), ("connect/endpoints", json.dumps([endpoint])),
                        ("scouting/multicast/enabled", "false")):
         conf.insert_json5(key, value)
     end = time.monotonic() + 60

@@ -15,14 +15,6 @@ ROOT = Path(__file__).resolve().parents[1]
 ARTIFACTS = ROOT / "tests" / "artifacts"
 
 
-def robot_data_dir() -> Path | None:
-    """Where PyPI ``example-robot-data`` keeps its URDFs (offline), if installed."""
-    import sysconfig
-
-    base = Path(sysconfig.get_paths()["purelib"]) / "cmeel.prefix" / "share" / "example-robot-data" / "robots"
-    return base if base.is_dir() else None
-
-
 @pytest.fixture
 def artifacts() -> Path:
     ARTIFACTS.mkdir(parents=True, exist_ok=True)

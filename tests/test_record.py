@@ -303,7 +303,7 @@ def test_web_ui_replay_controls_seek_and_pause_the_player(experiment_out: Path, 
 
     import zenoh
 
-    from tests.viser_client import ViserClient
+    from tests.harness.viser_client import ViserClient
 
     ep = _free_endpoint()
     with socket.socket() as s:

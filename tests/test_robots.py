@@ -9,7 +9,7 @@ import pinocchio as pin
 import pytest
 
 from shared import robots
-from tests.conftest import robot_data_dir
+from tests.harness.data import robot_data_dir
 
 
 def test_one_dof_matches_table_1() -> None:

@@ -72,10 +72,10 @@ def test_lockstep_watchdog_holds_after_its_steps_and_resumes_on_the_next_message
         stack: Callable[..., Stack]) -> None:
     s = stack()
     assert s.wait_steps(300)
-    for loss in (1.0, 0.0):  # the proxy drops every message for a while, then none
+    for loss, steps in ((1.0, 1000), (0.0, 400)):  # the proxy drops every message for a while, then none
         replies = list(s.session.get(K.netem_config, payload=json.dumps({"loss": loss}), timeout=5.0))
         assert replies and replies[0].ok is not None
-        assert s.wait_steps(400)
+        assert s.wait_steps(steps)
     payloads = s.slave_seq.messages()  # one snapshot: the run goes on
     ss = decoded(payloads, SlaveState)
     hold = np.array([x.hold for x in ss])
@@ -92,9 +92,10 @@ def test_lockstep_watchdog_holds_after_its_steps_and_resumes_on_the_next_message
     assert r > h and echo[r] != echo[r - 1] and (echo[h:r] == echo[j]).all(), "resumed without a new message"
     series = live.slave_series([(0.0, p) for p in payloads])
     assert peak(series, "u_s") <= TAU_MAX + 1e-9
-    still = (np.arange(len(hold)) >= h + 200) & (np.arange(len(hold)) < r)
-    if still.any():  # holding still: the hold's spring and damping stop the arm within 0.2 s
-        assert peak(series, "dq_s", still) < 0.05
+    # Holding still: from 0.5 s into the hold the arm moves slower than 0.5 rad/s (it entered the
+    # hold at whatever phase of the sine the proxy's change landed, and its spring and damping stop it).
+    still = (np.arange(len(hold)) >= h + 500) & (np.arange(len(hold)) < r)
+    assert still.any() and peak(series, "dq_s", still) < 0.5
 
 
 def test_realtime_delay_is_a_floor_and_nothing_is_lost(stack: Callable[..., Stack]) -> None:

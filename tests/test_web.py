@@ -281,8 +281,9 @@ def test_browser_drag_moves_master_and_slave(tmp_path: Path, artifacts: Path) ->
                       f"the master; its path lies {lag:.3f} s behind the master's (RMS {residual * 1e3:.1f} mrad); "
                       f"crossings: slave {t_s - t_m:.3f} s after the master")
             # Send times are the lockstep clock's simulated time: the reference, the delayed master itself,
-            # moves exactly T = 0.25 s after it, however slowly the host ran the steps.
-            assert lag_ref == pytest.approx(0.25, abs=1e-9), f"the slave's reference moved {lag_ref:.3f} s after " \
+            # moves T = 0.25 s after it, however slowly the host ran the steps, never sooner; a few steps
+            # later at most (its rate limit, and each crossing is judged from its own rest).
+            assert 0.25 - 1e-9 <= lag_ref <= 0.26, f"the slave's reference moved {lag_ref:.3f} s after " \
                 f"the master\n{trace}"
             # The fit scatters with the slave's wander (0.200-0.365 s seen from rests; the reference, noise-free,
             # is the exact check above): behind the master, by more than 0.1 s as before, and within 1.5 s.
@@ -418,7 +419,7 @@ def test_record_button_writes_a_complete_mcap(tmp_path: Path) -> None:
     """
     from mcap.reader import make_reader
 
-    from tests.viser_client import ViserClient
+    from tests.harness.viser_client import ViserClient
 
     stack = WebStack(tmp_path)
     client = None

@@ -294,7 +294,7 @@ def test_services_switch_controller_and_refuse_a_bad_one(stack: Callable[..., St
 def test_page_dropdown_switches_both_sites(tmp_path: Path) -> None:
     """Pick ``pd`` in the page's Controller dropdown and Apply: both services report it, and so does
     the page; an unknown kind is refused in the page and nothing is sent."""
-    from tests.viser_client import ViserClient
+    from tests.harness.viser_client import ViserClient
 
     keys = Keys("teleop")
     web = WebStack(tmp_path)

@@ -7,7 +7,7 @@ import pytest
 import viser
 
 from shared import robots
-from tests.conftest import robot_data_dir
+from tests.harness.data import robot_data_dir
 from tests.harness.net import free_port
 from web.scene import RobotView
 

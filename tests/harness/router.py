@@ -45,7 +45,7 @@ def running_router(log_dir: Path) -> Iterator[tuple[str, subprocess.Popen, zenoh
     proc = procs.start(log_dir, "router", "--listen", endpoint)
     session = None
     try:
-        session = open_session(endpoint)
+        session = open_session(endpoint, mode="client")  # all it sees through the router (stack.py says why)
         yield endpoint, proc, session
     finally:
         if session is not None:

@@ -71,7 +71,10 @@ class Stack:
             record: Keys (beyond slave/state, master/state and the stats) whose payloads to keep.
         """
         self.start("router")
-        self.session = open_session(self.endpoint)
+        # A client: everything it sees comes through the router. A peer would also get direct links
+        # from the services' peers, and a sample in flight while such a link comes up (a restarted
+        # service's) can miss it: seen once, a step of the master's missing from this session only.
+        self.session = open_session(self.endpoint, mode="client")
         self.slave_stream, self.master_stream, self.stats = (live.StreamRecorder(), live.StreamRecorder(),
                                                             live.StatsRecorder())
         self.slave_seq, self.master_seq = SeqStream(), SeqStream()
