@@ -280,10 +280,12 @@ def test_browser_drag_moves_master_and_slave(tmp_path: Path, artifacts: Path) ->
             trace += (f"\nslave's wander at rest {wander * 1e3:.1f} mrad; its reference moved {lag_ref:.3f} s after "
                       f"the master; its path lies {lag:.3f} s behind the master's (RMS {residual * 1e3:.1f} mrad); "
                       f"crossings: slave {t_s - t_m:.3f} s after the master")
-            # Send times are the lockstep clock's simulated time: the reference, the delayed master itself,
-            # moves T = 0.25 s after it, however slowly the host ran the steps, never sooner; a few steps
-            # later at most (its rate limit, and each crossing is judged from its own rest).
-            assert 0.25 - 1e-9 <= lag_ref <= 0.26, f"the slave's reference moved {lag_ref:.3f} s after " \
+            # Send times are the lockstep clock's simulated time, however slowly the host ran the steps:
+            # exactly, each slave state used the master's of T = 250 steps before; and the reference's
+            # move shows T after the master's (each crossing judged from its own rest: within 10 ms).
+            slave_states = [slave_state_decoder(2).decode(p) for _, p in seen.items[keys.slave_state]]
+            assert all(x.echo_seq == x.seq - 250 for x in slave_states if x.t_send >= t_m)
+            assert 0.24 <= lag_ref <= 0.26, f"the slave's reference moved {lag_ref:.3f} s after " \
                 f"the master\n{trace}"
             # The fit scatters with the slave's wander (0.200-0.365 s seen from rests; the reference, noise-free,
             # is the exact check above): behind the master, by more than 0.1 s as before, and within 1.5 s.
