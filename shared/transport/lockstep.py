@@ -178,17 +178,18 @@ class SiteClock:
             stop: threading.Event, on_idle: Callable[[], None] | None = None) -> None:
         """Until ``stop``: for each new step, ``publish(step(t, k, inputs))``.
 
-        ``on_idle`` is called about once a second of waiting (stats); a participant silent for
+        ``on_idle`` is called about once a second while no step comes (stats); a participant silent for
         ``timeout_s`` is named in the log, once per ``timeout_s``.
         """
         waited, last_idle = 0.0, time.monotonic()
         while not stop.is_set():
             payload = self._inbox.get(0.2)
-            now = time.monotonic()
-            if on_idle is not None and now - last_idle >= 1.0:
-                on_idle()
-                last_idle = now
             if payload is None:
+                # Only while no step comes: a stepping site's stats go out with its steps' windows.
+                now = time.monotonic()
+                if on_idle is not None and now - last_idle >= 1.0:
+                    on_idle()
+                    last_idle = now
                 waited += 0.2
                 if waited >= self.timeout_s:
                     log.warning("%s: no step from the proxy (netem --clock lockstep) for %.0f s after step %d: "
