@@ -23,8 +23,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.machine import describe  # noqa: E402
+from shared.loop import build  # noqa: E402
 from shared.scenario import load  # noqa: E402
-from shared.teleop import build  # noqa: E402
 
 SCENARIO = "paper-2dof-sine"
 

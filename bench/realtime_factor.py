@@ -22,8 +22,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench.machine import describe  # noqa: E402
 from shared import robots  # noqa: E402
 from shared.experiment import run  # noqa: E402
+from shared.loop import build  # noqa: E402
 from shared.scenario import load  # noqa: E402
-from shared.teleop import build  # noqa: E402
 
 
 def per_call_us(stmt: str, env: dict, repeats: int) -> float:

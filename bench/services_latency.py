@@ -30,7 +30,7 @@ import zenoh
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # a plain `python bench/…` run, without the editable install
 
-from shared.transport.codec import peek_header  # noqa: E402
+from shared.codec import peek_header  # noqa: E402
 from shared.transport.keys import Keys  # noqa: E402
 
 K = Keys("bench")

@@ -33,9 +33,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.machine import describe  # noqa: E402
-from shared import demo  # noqa: E402
-from shared.analysis import live  # noqa: E402
-from shared.transport.codec import DecodeError, peek_header  # noqa: E402
+from shared.cli import demo  # noqa: E402
+from shared.codec import DecodeError, peek_header  # noqa: E402
+from shared.transport import live_metrics as live  # noqa: E402
 from shared.transport.keys import Keys  # noqa: E402
 
 TICK = os.sysconf("SC_CLK_TCK")

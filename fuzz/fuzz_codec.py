@@ -1,4 +1,4 @@
-"""Fuzz target: the control streams' decoders (shared/transport/codec.py).
+"""Fuzz target: the control streams' decoders (shared/codec.py).
 
 Every payload must give a valid message or :class:`DecodeError` (the documented, counted drop);
 a decoded message must be what a service may act on: the schema version, finite floats, vectors of
@@ -16,8 +16,8 @@ import atheris
 # Instrument only our code: coverage feedback comes from the Python validation after msgspec's
 # (compiled, uninstrumented) parse; numpy/msgspec would only slow every run.
 with atheris.instrument_imports(include=["shared"]):
+    from shared.codec import TASK_FIELDS, DecodeError, MessageDecoder, peek_header
     from shared.messages import SCHEMA_VERSION, MasterState, OperatorCommand, SlaveState
-    from shared.transport.codec import TASK_FIELDS, DecodeError, MessageDecoder, peek_header
 
 N = 2  # the paper's 2-DOF arms: what the services decode with
 DECODERS = [MessageDecoder(cls, n) for cls in (MasterState, SlaveState, OperatorCommand) for n in (N, None)]

@@ -45,8 +45,8 @@ DEEP_JSON = b'{"delay": ' + b"[" * 1500
 def _codec_seeds() -> list[bytes]:
     import msgspec
 
+    from shared.codec import encode
     from shared.messages import MasterState, OperatorCommand, SlaveState
-    from shared.transport.codec import encode
 
     msgs = [_filled(MasterState, t_send=1.5), _filled(SlaveState, t_send=1.5, hold=True),
             OperatorCommand(seq=1, t_send=1.0, kind="sine", amplitude=[1.0, 2.0], frequency_hz=0.5, seed=3),

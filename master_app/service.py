@@ -3,7 +3,7 @@
 Reads the operator's commands (``<prefix>/operator/command``), run-time settings
 (``<prefix>/master/config``: ``{"controller": "pd"}``, ``{"reset": true}``) and the delayed slave state
 (``<prefix>/link/slave/state``, after the proxy); publishes its own state on
-``<prefix>/master/state``. The control scheme is :class:`shared.teleop.MasterSite`, unchanged;
+``<prefix>/master/state``. The control scheme is :class:`shared.sites.MasterSite`, unchanged;
 this module only moves bytes; the clock (real time or lockstep) is :func:`run_service`'s.
 """
 
@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import sys
 
+from shared.codec import DecodeError, operator_command_decoder, slave_state_decoder
 from shared.messages import MasterState
-from shared.teleop import MasterSite
-from shared.transport.codec import DecodeError, operator_command_decoder, slave_state_decoder
+from shared.sites import MasterSite
 from shared.transport.publish import PayloadQueue
-from shared.transport.service import ServiceContext, drain, feed, first_seq, run_service, service_parser
+from shared.transport.service import ServiceContext, configure, drain, feed, first_seq, run_service, service_parser
 
 
 class MasterAdapter:
@@ -35,17 +35,10 @@ class MasterAdapter:
 
     def step(self, t: float, inputs: list[tuple[float, bytes]], seq: int | None) -> MasterState:
         ctx, counters = self.ctx, self.ctx.counters
-        for _, payload in drain(ctx, self.configs, "master config"):
-            try:
-                new = self.site.configure(t, payload)
-            except ValueError as exc:
-                ctx.drops.drop("config", f"master config: {exc}")
-                continue
-            counters["configs"] += 1
-            if new is not self.site:
-                self.site = new
-                counters["resets"] += 1
-                ctx.info["controller"] = new.scenario.controller
+        applied = counters["configs"]
+        self.site = configure(ctx, self.configs, self.site, t, "master config")
+        if counters["configs"] != applied:
+            ctx.info["controller"] = self.site.scenario.controller
         site = self.site
         for _, payload in drain(ctx, self.commands, "operator command"):
             try:

@@ -4,7 +4,7 @@ The protocol is :mod:`shared.transport.lockstep`'s. Per step ``k`` at ``t = k * 
 slave→master line releases at ``t`` goes to the master with the step; the master's state of ``k``
 enters the master→slave line at ``t``; what that line releases at ``t`` goes to the slave with the
 step; the slave's state of ``k`` enters the slave→master line at ``t``. This is the in-process
-loop's order (:meth:`shared.teleop.Teleop.step`) with the same :class:`DelayLine` and the same
+loop's order (:meth:`shared.loop.Teleop.step`) with the same :class:`DelayLine` and the same
 seeded draws, so both compute the same run. While the delay is positive nothing sent at ``k`` is
 due at ``k``, and both sites get their step at once.
 
@@ -22,7 +22,7 @@ from dataclasses import asdict
 import zenoh
 
 from shared.blocks.channel import ChannelParams, DelayLine
-from shared.transport.codec import DecodeError, peek_header
+from shared.codec import DecodeError, peek_header
 from shared.transport.keys import Keys
 from shared.transport.lockstep import RESEND_S, TIMEOUT_S, Inbox, Step, encode_step, step_publisher
 from shared.transport.publish import declare_control_publisher

@@ -29,13 +29,13 @@ import zenoh
 
 from netem.lockstep import LockstepDirection, ProxyClock
 from shared.blocks.channel import ChannelParams, DelayLine, direction
-from shared.transport.codec import DecodeError, DropCounter, peek_header
+from shared.codec import DecodeError, DropCounter, peek_header
+from shared.config import parse_object
 from shared.transport.keys import Keys
 from shared.transport.lockstep import add_clock_argument, clock_from
 from shared.transport.publish import declare_control_publisher
-from shared.transport.router import install_stop_handlers
 from shared.transport.rtloop import ms_summary
-from shared.transport.zenoh_cli import add_zenoh_arguments, config_from_args, keys_from_args
+from shared.transport.zenoh_cli import add_zenoh_arguments, config_from_args, install_stop_handlers, keys_from_args
 
 log = logging.getLogger("teleop.netem")
 SETTINGS = ("delay", "jitter", "loss", "seed")
@@ -43,19 +43,10 @@ SETTINGS = ("delay", "jitter", "loss", "seed")
 
 def parse_settings(text: str | bytes, current: ChannelParams) -> ChannelParams:
     """Apply a JSON object of (some) settings to ``current``; raises ValueError naming the field."""
-    try:
-        changes = json.loads(text)
-    except (ValueError, UnicodeDecodeError) as e:
-        raise ValueError(f"bad JSON: {e}") from None
-    except RecursionError:  # json recurses per nesting level (found by fuzz/fuzz_netem_settings.py)
-        raise ValueError("bad JSON: nested too deeply") from None
-    if not isinstance(changes, dict):
-        raise ValueError("expected a JSON object such as {\"delay\": 0.25}")
+    changes = parse_object(text, SETTINGS, "config")
     for key, value in changes.items():
-        if key not in SETTINGS:
-            raise ValueError(f"{key}: unknown setting (known: {', '.join(SETTINGS)})")
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ValueError(f"{key} = {value!r}: must be a number")
+            raise ValueError(f"config.{key} = {value!r}: must be a number")
     # Floats stay floats in the JSON we send back, whichever way the user wrote them.
     try:
         changes = {k: v if k == "seed" else float(v) for k, v in changes.items()}

@@ -2,7 +2,7 @@
 
     run(scenario=load("paper-2dof-sine"))  ->  Result(series, metrics)
 
-The loop is :func:`shared.teleop.build`'s; this module only clocks it, records the messages that
+The loop is :func:`shared.loop.build`'s; this module only clocks it, records the messages that
 crossed the channel, and writes ``metrics.json``, ``timeseries.npz`` and the figures.
 """
 
@@ -12,77 +12,63 @@ import argparse
 import json
 import sys
 import time
-from collections.abc import Iterable
-from dataclasses import asdict, dataclass
+from collections.abc import Callable, Iterable
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
-from shared.analysis import figures, metrics, stability
+from shared.analysis import figures
 from shared.analysis.outdir import atomic_files
 from shared.analysis.series import Recorder, first_nonfinite
+from shared.analysis.summary import run_metrics, summary_line
+from shared.codec import encode
+from shared.loop import Teleop, build
+from shared.record.experiment_record import write_experiment_record
+from shared.results import Result, SimulationError, jsonable
 from shared.scenario import Scenario, ScenarioError, load
 from shared.scenario_flags import add_override_flags, overrides_from
-from shared.teleop import Teleop, build, matrix
-from shared.transport.codec import encode
+
+# Re-exported: what a caller of ``run`` needs, in one import.
+__all__ = ["Result", "SimulationError", "jsonable", "main", "run", "run_metrics", "summary_line", "write"]
 
 
-class SimulationError(RuntimeError):
-    """A non-finite value appeared: names the signal, the step and the time."""
-
-
-@dataclass
-class Result:
-    scenario: Scenario
-    series: dict[str, np.ndarray]
-    metrics: dict[str, object]
-    #: Every tick's (master, slave) messages as the services encode them (``keep_messages``), for a
-    #: record with every field of every message; None: the record is rebuilt from the series.
-    messages: list[tuple[bytes, bytes]] | None = None
-
-
-def run(*, scenario: Scenario, progress: bool = False, keep_messages: bool = False) -> Result:
+def run(*, scenario: Scenario, progress: bool = False, keep_messages: bool = False,
+        recorder: Callable[[], Recorder] = Recorder) -> Result:
     """Run ``scenario`` to its end.
 
     Args:
         scenario: What to run.
         progress: Show a progress bar on stderr.
         keep_messages: Keep every message, encoded (``Result.messages``): about 1 kB a tick.
+        recorder: Makes the recorder of the series (a subclass may keep more fields: ``teleop sweep``'s).
 
     Raises:
         ScenarioError: the scenario cannot be built.
-        SimulationError: NaN or inf in any signal (the run stops within one chunk of it).
+        SimulationError: NaN or inf in any signal (the run stops within one chunk of it; the
+            exception's ``result`` holds the series up to there).
     """
     loop = build(scenario)
     dt, steps = scenario.dt, int(round(scenario.duration / scenario.dt))
-    rec = Recorder()
+    rec = recorder()
     messages: list[tuple[bytes, bytes]] | None = [] if keep_messages else None
     ticks = tqdm(range(steps), desc=scenario.name, unit="step", unit_scale=True, disable=not progress,
                  mininterval=0.5, file=sys.stderr)
     wall0 = time.perf_counter()
     # Divergence is detected and reported below, with its step and signal; numpy's own overflow
     # warnings would only bury that message.
-    with np.errstate(all="ignore"):
-        _loop(loop, ticks, rec, dt, messages)
+    try:
+        with np.errstate(all="ignore"):
+            _loop(loop, ticks, rec, dt, messages)
+            series = rec.arrays()
+            if bad := first_nonfinite({k: v[-(steps % Recorder.CHUNK or Recorder.CHUNK):] for k, v in series.items()}):
+                _raise_nonfinite(bad, steps - (steps % Recorder.CHUNK or Recorder.CHUNK), dt)
+    except SimulationError as exc:
+        exc.result = Result(scenario, rec.arrays(), {}, messages, str(exc))
+        raise
     wall = time.perf_counter() - wall0
-    series = rec.arrays()
-    if bad := first_nonfinite({k: v[-(steps % Recorder.CHUNK or Recorder.CHUNK):] for k, v in series.items()}):
-        _raise_nonfinite(bad, steps - (steps % Recorder.CHUNK or Recorder.CHUNK), dt)
     return Result(scenario, series, run_metrics(scenario, series, scenario.duration / wall), messages)
-
-
-def run_metrics(scenario: Scenario, series: dict[str, np.ndarray], realtime_factor: float) -> dict[str, object]:
-    """The metrics of a run's series (``metrics.json``): the same for the in-process loop and a
-    distributed lockstep run of the same scenario, but for ``realtime_factor``."""
-    n = series["q_m"].shape[1] if series["q_m"].ndim == 2 else 1
-    m = metrics.compute(series, K_p=matrix(scenario.slave.K_p, n, "slave.K_p"), delay_s=scenario.channel.delay,
-                        dt=scenario.dt)
-    m["realtime_factor"] = realtime_factor
-    m["llewellyn"] = {k: v for k, v in stability.report_dict(scenario).items() if k in ("band_hz", "holds", "t_max_s")}
-    m["delay_s"] = scenario.channel.delay
-    m["steps"] = len(series["t"])
-    return m
 
 
 def _loop(loop: Teleop, ticks: Iterable[int], rec: Recorder, dt: float,
@@ -113,22 +99,8 @@ def write(result: Result, out: Path) -> list[Path]:
                                       delay_s=result.scenario.channel.delay, dt=result.scenario.dt, out=tmp)
         (tmp / "figures.json").write_text(json.dumps(drawn, indent=2) + "\n")
         # The run as an MCAP record (docs/records.md), moved in with the rest.
-        from shared.record.experiment_record import write_experiment_record
-
         write_experiment_record(result, tmp / "record.mcap")
     return written
-
-
-def jsonable(x: object) -> object:
-    if isinstance(x, dict):
-        return {k: jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [jsonable(v) for v in x]
-    if isinstance(x, float):
-        return None if not np.isfinite(x) else round(x, 9)
-    if isinstance(x, np.floating | np.integer | np.bool_):
-        return jsonable(x.item())
-    return x
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -150,14 +122,3 @@ def main(argv: list[str] | None = None) -> int:
     print(summary_line(scenario.name, result.metrics))
     print(f"wrote {args.out}/metrics.json, timeseries.npz and figures (positions.png, velocities.png, ...)")
     return 0
-
-
-def summary_line(name: str, m: dict) -> str:
-    """The one line a run's metrics are summed up in (``teleop experiment``, ``teleop demo --lockstep``)."""
-    return (f"{name}: tracking_nrmse {m['tracking_nrmse']:.4f}, "
-            f"velocity_rmse observer {_fmt(m['velocity_rmse_observer'])} vs fd {_fmt(m['velocity_rmse_fd'])} rad/s, "
-            f"{m['realtime_factor']:.1f}x real time")
-
-
-def _fmt(values: object) -> str:
-    return "[" + ", ".join(f"{v:.4f}" for v in values) + "]"  # type: ignore[union-attr]

@@ -33,8 +33,9 @@ import numpy as np  # noqa: E402
 
 from shared.analysis import stability  # noqa: E402
 from shared.analysis.metrics import channel_energy, delayed  # noqa: E402
+from shared.results import Result  # noqa: E402
 from shared.scenario import Scenario, load  # noqa: E402
-from shared.sweep import CaseResult, run_case  # noqa: E402
+from shared.sweep import run_case  # noqa: E402
 
 MASTER, SLAVE, EST1, EST2 = "tab:blue", "tab:red", "tab:green", "k"
 MAX_POINTS = 5000
@@ -99,7 +100,7 @@ def scenario_of(case: Case, feedforward: str, quick: bool) -> Scenario:
     return load(case.scenario, over)
 
 
-def run_all(quick: bool, log: bool = True) -> dict[tuple[str, str], CaseResult]:
+def run_all(quick: bool, log: bool = True) -> dict[tuple[str, str], Result]:
     """Every case with both feed-forwards; runs that diverge come back with ``error`` set."""
     out = {}
     for case in CASES:
@@ -162,7 +163,7 @@ def _j(a: np.ndarray, j: int) -> np.ndarray:
     return a[:, j]
 
 
-def draw_paper_figures(runs: dict[tuple[str, str], CaseResult], out: Path) -> dict[str, dict[str, object]]:
+def draw_paper_figures(runs: dict[tuple[str, str], Result], out: Path) -> dict[str, dict[str, object]]:
     """Figs. 3–6 and 8–14 from the ``exact`` runs."""
     log = FigureLog(out)
     for fig_no, case_key in ((3, "1dof-T0"), (4, "1dof-T2")):
@@ -256,7 +257,7 @@ def _zoom_inset(log: FigureLog, s: dict[str, np.ndarray], window: tuple[float, f
         xlim=window)
 
 
-def draw_feedforward(runs: dict[tuple[str, str], CaseResult], out: Path) -> dict[str, object]:
+def draw_feedforward(runs: dict[tuple[str, str], Result], out: Path) -> dict[str, object]:
     """Tracking error ``q_s − K_p q_m(t − T)`` with eq. 9 exact and as printed, one panel per case."""
     keys = [c.key for c in CASES]
     fig, axes = plt.subplots(len(keys), 1, figsize=(9, 1.9 * len(keys) + 0.7), squeeze=False)
@@ -312,7 +313,7 @@ def draw_llewellyn(out: Path) -> dict[str, object]:
 # --- results.md ----------------------------------------------------------------------------------
 
 
-def case_metrics(r: CaseResult) -> dict[str, object]:
+def case_metrics(r: Result) -> dict[str, object]:
     """The numbers of the results table for one run."""
     if r.error:
         return {"error": r.error}
@@ -374,7 +375,7 @@ def llewellyn_facts() -> dict[str, object]:
     return out
 
 
-def write_results(runs: dict[tuple[str, str], CaseResult], figs: dict[str, dict[str, object]], path: Path,
+def write_results(runs: dict[tuple[str, str], Result], figs: dict[str, dict[str, object]], path: Path,
                   quick: bool) -> None:
     cm = {k: case_metrics(r) for k, r in runs.items()}
     ll = llewellyn_facts()

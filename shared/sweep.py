@@ -2,7 +2,7 @@
 
     teleop sweep --delays 0 0.1 0.5 2 --controllers ismc pd wave tdpa --seeds 0 1 --out runs/sweep
 
-Every run is the in-process loop of :func:`shared.teleop.build` on the same scenario with only
+Every run is the in-process loop of :func:`shared.loop.build` on the same scenario with only
 ``controller``, ``channel.delay`` and ``seed`` changed; each ``(controller, seed)`` also runs at
 ``T = 0``, the delay-free reference its delayed runs are judged against
 (:func:`shared.analysis.metrics.reference_error`). Metrics per run (``sweep.csv``, one row each):
@@ -36,12 +36,17 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from shared import experiment
 from shared.analysis import metrics as M
 from shared.analysis import stability
-from shared.analysis.series import Recorder, first_nonfinite
+from shared.analysis.series import Recorder
 from shared.blocks import pd_controller
+from shared.factory import CONTROLLERS, force_scale, matrix, pd_params
+
+# The comparison needs a few fields beyond the experiment's series (shared.analysis.series).
+from shared.record.experiment_record import write_experiment_record
+from shared.results import Result, SimulationError, jsonable
 from shared.scenario import Scenario, ScenarioError, load
-from shared.teleop import CONTROLLERS, build, force_scale, matrix, pd_params
 
 # The comparison needs a few fields beyond the experiment's series (shared.analysis.series).
 EXTRA_MASTER = {"tau_port_m": "tau_port", "f_fb": "f_fb", "e_in_m": "e_in", "e_out_m": "e_out"}
@@ -79,47 +84,30 @@ def _stack(msgs: Sequence, attr: str, width: int) -> np.ndarray:
     return np.array(rows, dtype=float)
 
 
-@dataclass
-class CaseResult:
-    """One run: its series (with the extras) and its metrics, or the error that stopped it."""
-
-    scenario: Scenario
-    series: dict[str, np.ndarray]
-    metrics: dict[str, object]
-    error: str = ""
-
-
-def run_case(scenario: Scenario, reference: dict[str, np.ndarray] | None = None) -> CaseResult:
-    """Run ``scenario`` like ``teleop experiment`` and add the comparison metrics.
+def run_case(scenario: Scenario, reference: dict[str, np.ndarray] | None = None) -> Result:
+    """Run ``scenario`` by ``teleop experiment``'s own :func:`shared.experiment.run`, keeping the
+    comparison's extra fields, and add the comparison metrics.
 
     A run that diverges is not an exception here: it comes back with ``error`` set and the
     series up to the first chunk that held a non-finite value.
     """
-    loop = build(scenario)
-    dt, steps = scenario.dt, int(round(scenario.duration / scenario.dt))
-    rec = CompareRecorder()
-    error = ""
-    with np.errstate(all="ignore"):
-        for k in range(steps):
-            m_msg, s_msg = loop.step(k * dt)
-            rec.add(k * dt, m_msg, s_msg)
-            if (k + 1) % Recorder.CHUNK == 0 and (bad := first_nonfinite(rec.last_chunk())):
-                error = f"non-finite {bad[0]} near t = {(k + 1 - Recorder.CHUNK + bad[1]) * dt:.3f} s"
-                break
-    series = rec.arrays()
-    if not error and (bad := first_nonfinite(series)):
-        error = f"non-finite {bad[0]} at t = {bad[1] * dt:.3f} s"
-    n, m = loop.slave.robot.n, loop.slave.robot.task_dim
-    K_p = matrix(scenario.slave.K_p, n, "slave.K_p")
-    out: dict[str, object] = {"delay_s": scenario.channel.delay, "controller": scenario.controller}
-    if not error:
+    try:
+        res = experiment.run(scenario=scenario, recorder=CompareRecorder)
+    except SimulationError as exc:
+        assert exc.result is not None
+        res = exc.result
+    # No wall-clock figure in a sweep's outputs: a seeded grid gives the same files every time.
+    res.metrics.pop("realtime_factor", None)
+    res.metrics = {"delay_s": scenario.channel.delay, "controller": scenario.controller, **res.metrics}
+    if not res.error:
+        n, m = res.series["q_m"].shape[1], res.series["f_h"].shape[1]
+        K_p = matrix(scenario.slave.K_p, n, "slave.K_p")
+        # A delay-free run is its own reference (its reference errors are 0 by definition).
+        ref = res.series if reference is None and scenario.channel.delay == 0 else reference
         with np.errstate(all="ignore"):
-            out |= M.compute(series, K_p=K_p, delay_s=scenario.channel.delay, dt=dt)
-            # A delay-free run is its own reference (its reference errors are 0 by definition).
-            ref = series if reference is None and scenario.channel.delay == 0 else reference
-            out |= M.compare(series, ref, K_p=K_p, kappa=force_scale(scenario, m),
-                             delay_s=scenario.channel.delay, dt=dt)
-    return CaseResult(scenario, series, out, error)
+            res.metrics |= M.compare(res.series, ref, K_p=K_p, kappa=force_scale(scenario, m),
+                                     delay_s=scenario.channel.delay, dt=scenario.dt)
+    return res
 
 
 # --- the grid ------------------------------------------------------------------------------------
@@ -147,7 +135,7 @@ def _scenario_of(task: Task) -> Scenario:
     return load(task.scenario, over)
 
 
-def _row(task: Task, res: CaseResult) -> dict[str, object]:
+def _row(task: Task, res: Result) -> dict[str, object]:
     m = res.metrics
     v_lim = float(np.min(res.scenario.slave.velocity_limit))
     stable = not res.error and float(m.get("slave_velocity_max", math.inf)) < v_lim
@@ -160,14 +148,11 @@ def _row(task: Task, res: CaseResult) -> dict[str, object]:
     return row
 
 
-def write_run(res: CaseResult, folder: Path) -> Path:
+def write_run(res: Result, folder: Path) -> Path:
     """The run's ``record.mcap`` (as ``teleop experiment`` writes it) and ``metrics.json`` in ``folder``.
 
     A diverged run is recorded too, up to where it stopped: its record is where to look why.
     """
-    from shared.experiment import jsonable
-    from shared.record.experiment_record import write_experiment_record
-
     folder.mkdir(parents=True, exist_ok=True)
     # Written under a temporary name and moved: a record.mcap that exists is complete.
     tmp = folder / f".record.mcap.partial-{os.getpid()}"
@@ -177,7 +162,7 @@ def write_run(res: CaseResult, folder: Path) -> Path:
     return folder / "record.mcap"
 
 
-def _finish(task: Task, res: CaseResult) -> None:
+def _finish(task: Task, res: Result) -> None:
     if task.record_dir is not None:
         write_run(res, Path(task.record_dir) / task.name)
 

@@ -2,7 +2,7 @@
 
 Reads the delayed master state (``<prefix>/link/master/state``, after the proxy) and run-time
 settings (``<prefix>/slave/config``: wall, estimator, controller, reset); publishes its state on
-``<prefix>/slave/state``. The control scheme is :class:`shared.teleop.SlaveSite`, unchanged; the
+``<prefix>/slave/state``. The control scheme is :class:`shared.sites.SlaveSite`, unchanged; the
 watchdog there judges freshness by site arrival time, never by the sender's clock. The clock
 (real time or lockstep) is :func:`run_service`'s.
 """
@@ -11,11 +11,12 @@ from __future__ import annotations
 
 import sys
 
+from shared.codec import master_state_decoder
+from shared.factory import estimator_kind
 from shared.messages import SlaveState
-from shared.teleop import SlaveSite, estimator_kind
-from shared.transport.codec import master_state_decoder
+from shared.sites import SlaveSite
 from shared.transport.publish import PayloadQueue
-from shared.transport.service import ServiceContext, drain, feed, first_seq, run_service, service_parser
+from shared.transport.service import ServiceContext, configure, feed, first_seq, run_service, service_parser
 
 
 class SlaveAdapter:
@@ -36,16 +37,9 @@ class SlaveAdapter:
 
     def step(self, t: float, inputs: list[tuple[float, bytes]], seq: int | None) -> SlaveState:
         ctx, counters = self.ctx, self.ctx.counters
-        for _, payload in drain(ctx, self.configs, "slave config"):
-            try:
-                new = self.site.configure(t, payload)
-            except ValueError as exc:
-                ctx.drops.drop("config", f"slave config: {exc}")
-                continue
-            counters["configs"] += 1
-            if new is not self.site:  # a reset or a new controller: a fresh site, numbering going on
-                counters["resets"] += 1
-            self.site = new
+        applied = counters["configs"]
+        self.site = configure(ctx, self.configs, self.site, t, "slave config")
+        if counters["configs"] != applied:
             self._report()
         site = self.site
         feed(ctx, inputs, self.decode_master, site.receive, "master")

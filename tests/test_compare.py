@@ -14,8 +14,10 @@ import numpy as np
 import pytest
 
 from shared import reproduce, sweep
+from shared.factory import CONTROLLERS
+from shared.results import Result
 from shared.scenario import load
-from shared.teleop import CONTROLLERS, SlaveSite
+from shared.sites import SlaveSite
 
 FREE = {"wall.enabled": False, "duration": 4.0, "channel.delay": 0.05}
 
@@ -27,13 +29,13 @@ NRMSE_BOUND = {"ismc": 0.02, "ismc-fd": 0.02, "pd": 0.6, "wave": 0.1, "tdpa": 0.
 
 
 @pytest.fixture(scope="module")
-def free_runs() -> dict[str, sweep.CaseResult]:
+def free_runs() -> dict[str, Result]:
     return {c: sweep.run_case(load("paper-1dof", {**FREE, "controller": c})) for c in CONTROLLERS}
 
 
 @pytest.mark.parametrize("controller", CONTROLLERS)
 def test_each_controller_keeps_the_slave_stable_and_tracking_at_a_small_delay(
-        free_runs: dict[str, sweep.CaseResult], controller: str) -> None:
+        free_runs: dict[str, Result], controller: str) -> None:
     r = free_runs[controller]
     m, s = r.metrics, r.series
     print(controller, {k: m[k] for k in ("tracking_nrmse_free", "drift", "energy_min", "max_torque_slave")})
@@ -47,7 +49,7 @@ def test_each_controller_keeps_the_slave_stable_and_tracking_at_a_small_delay(
 
 
 def test_wave_and_tdpa_channels_are_passive_and_the_ismc_master_feels_no_drag(
-        free_runs: dict[str, sweep.CaseResult]) -> None:
+        free_runs: dict[str, Result]) -> None:
     # Wave variables: passive for any T by construction. TDPA: each port gives out at most what the
     # other put in; the offline observer uses true velocities where the slave's PC used estimated
     # ones, hence a tolerance of a few µJ.

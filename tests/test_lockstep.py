@@ -8,8 +8,8 @@ from collections.abc import Iterator
 
 import pytest
 
+from shared.factory import CONTROLLERS
 from shared.scenario import builtin_names, load
-from shared.teleop import CONTROLLERS
 from tests.harness import lockstep
 from tests.harness.lockstep import Case
 from tests.harness.router import running_router

@@ -23,8 +23,8 @@ import msgspec
 import pytest
 import zenoh
 
-from shared.analysis import live
 from shared.messages import SlaveState
+from shared.transport import live_metrics as live
 from tests.harness.net import free_port
 from tests.harness.procs import ROOT
 from tests.harness.router import open_session, peer_config

@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 import zenoh
 
+from shared.codec import encode, master_state_decoder, peek_header
 from shared.messages import MasterState, SlaveState
-from shared.transport.codec import encode, master_state_decoder, peek_header
 from shared.transport.keys import Keys
 from shared.transport.publish import PayloadQueue, declare_control_publisher
 from shared.transport.rtloop import RtLoop

@@ -15,9 +15,9 @@ from hypothesis import strategies as st
 
 from netem.service import parse_settings
 from shared.blocks.channel import ChannelParams
+from shared.codec import DecodeError, MessageDecoder, encode
 from shared.messages import MasterState, OperatorCommand, SlaveState
 from shared.scenario import ScenarioError, convert_scenario
-from shared.transport.codec import DecodeError, MessageDecoder, encode
 
 FAST = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 DECODERS = [MessageDecoder(MasterState, 2), MessageDecoder(SlaveState, 2), MessageDecoder(OperatorCommand, 2)]

@@ -280,7 +280,7 @@ def test_replay_republishes_under_its_prefix(experiment_out: Path) -> None:
         router.send_signal(signal.SIGINT)
         router.wait(timeout=10)
     assert len(got) > 1000  # 2000 sent; a subscriber that joined late misses the first ones
-    from shared.transport.codec import master_state_decoder
+    from shared.codec import master_state_decoder
 
     msgs = [master_state_decoder(2).decode(p) for p in got]  # what the services send: validates
     seqs = [m.seq for m in msgs]

@@ -9,8 +9,8 @@ from pathlib import Path
 import pytest
 
 from shared.experiment import SimulationError, run
+from shared.loop import build
 from shared.scenario import ScenarioError, builtin_names, load
-from shared.teleop import build
 
 PAPER = ["paper-1dof", "paper-1dof-delay", "paper-2dof-sine", "paper-2dof-random", "paper-2dof-contact"]
 

@@ -21,11 +21,11 @@ import msgspec
 import numpy as np
 import pytest
 
-from shared.analysis import live
+from shared.codec import encode, peek_header
 from shared.experiment import jsonable, run, summary_line
 from shared.messages import MasterState, OperatorCommand, SlaveState
 from shared.scenario import load
-from shared.transport.codec import encode, peek_header
+from shared.transport import live_metrics as live
 from shared.transport.publish import declare_control_publisher
 from tests.harness.net import free_port, wait_for
 from tests.harness.procs import ROOT

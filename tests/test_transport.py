@@ -22,8 +22,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from shared.messages import MasterState, OperatorCommand, SlaveState
-from shared.transport.codec import (
+from shared.codec import (
     DecodeError,
     DropCounter,
     encode,
@@ -31,6 +30,7 @@ from shared.transport.codec import (
     operator_command_decoder,
     peek_header,
 )
+from shared.messages import MasterState, OperatorCommand, SlaveState
 from shared.transport.keys import Keys
 from shared.transport.publish import LatestValue, PayloadQueue, declare_control_publisher, stats_publisher
 from shared.transport.rtloop import LoopStats, RtLoop, percentiles

@@ -22,11 +22,11 @@ import pytest
 import viser
 import zenoh
 
-from shared.analysis import live
+from shared.codec import encode, master_state_decoder, operator_command_decoder, slave_state_decoder
 from shared.messages import MasterState, OperatorCommand, SlaveState
 from shared.record.mcap_reader import read_record
 from shared.scenario import load
-from shared.transport.codec import encode, master_state_decoder, operator_command_decoder, slave_state_decoder
+from shared.transport import live_metrics as live
 from shared.transport.keys import Keys
 from tests.harness.net import free_port, zconf
 from tests.harness.web import FLAGS, Collector, WebStack, chromium_or_skip, fake_proxy, step, wait_for

@@ -19,12 +19,14 @@ import numpy as np
 import pytest
 import zenoh
 
-from shared.analysis import live
+from shared.blocks.ismc import IsmcMaster, IsmcSlave
 from shared.blocks.pd_controller import PDMaster, PDSlave
 from shared.blocks.plant import PlantState
+from shared.codec import peek_header
+from shared.factory import with_controller
 from shared.scenario import load
-from shared.teleop import IsmcMaster, IsmcSlave, MasterSite, SlaveSite, with_controller
-from shared.transport.codec import peek_header
+from shared.sites import MasterSite, SlaveSite
+from shared.transport import live_metrics as live
 from shared.transport.keys import Keys
 from tests.harness.net import free_port, wait_for
 from tests.harness.stack import DELAY, K, Stack

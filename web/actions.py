@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from shared.blocks.environment import WallParams
+from shared.factory import with_controller
 from shared.scenario import Scenario
-from shared.teleop import with_controller
 from web.bus import Bus
 from web.record import WebRecorder
 
@@ -240,8 +240,8 @@ class Actions:
     def set_controller(self, kind: str) -> Notice:
         """Switch both sites to the control law ``kind``: a reset with the new law.
 
-        Checked first as the sites check it (:func:`shared.teleop.with_controller`: one of
-        :data:`shared.teleop.CONTROLLERS`, and gains the law can run with), so a refusal sends
+        Checked first as the sites check it (:func:`shared.factory.with_controller`: one of
+        :data:`shared.factory.CONTROLLERS`, and gains the law can run with), so a refusal sends
         nothing. Each site reports the law it runs in its stats; the page shows them (a site that
         did not switch shows as a mismatch).
         """
@@ -264,7 +264,7 @@ class Actions:
 
     def _restart(self, changes: dict) -> None:
         # Both halves of the law restart together: each site rebuilds its own from the same scenario
-        # (shared.teleop). The fresh master's stream reaches the slave T later; until then the slave
+        # (shared.sites). The fresh master's stream reaches the slave T later; until then the slave
         # follows what the old master sent, still in flight in the proxy.
         self.bus.configure_master(changes)
         self.bus.configure_slave(changes)

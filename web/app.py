@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import signal
 import sys
 import threading
 import time
@@ -21,12 +20,12 @@ import numpy as np
 import viser
 import zenoh
 
+from shared.factory import CONTROLLERS, make_robot
 from shared.messages import MasterState, SlaveState
 from shared.robots import Robot
 from shared.scenario import Scenario, ScenarioError, load
-from shared.teleop import CONTROLLERS, make_robot
 from shared.transport.keys import Keys
-from shared.transport.zenoh_cli import add_zenoh_arguments, config_from_args, keys_from_args
+from shared.transport.zenoh_cli import add_zenoh_arguments, config_from_args, install_stop_handlers, keys_from_args
 from web import scene as sc
 from web.actions import OBSERVERS, PRESETS, Actions, Notice, Task, format_netem
 from web.bus import Bus
@@ -548,8 +547,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    install_stop_handlers(stop)
     with zenoh.open(conf) as session:
         try:
             page = Page(session, keys, scenario, args)

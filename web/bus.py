@@ -18,14 +18,14 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from shared.messages import MasterState, OperatorCommand, SlaveState
-from shared.transport.codec import (
+from shared.codec import (
     DecodeError,
     encode,
     master_state_decoder,
     peek_header,
     slave_state_decoder,
 )
+from shared.messages import MasterState, OperatorCommand, SlaveState
 from shared.transport.keys import Keys
 
 

@@ -1,6 +1,6 @@
 """The web UI's record button: the same MCAP record as ``teleop record``, started from the page.
 
-The record is a :class:`shared.record.live.LiveRecording` on the page's own Zenoh session: the
+The record is a :class:`shared.transport.recorder.LiveRecording` on the page's own Zenoh session: the
 same writer, channels, JSON Schemas and metadata as ``teleop record`` (docs/records.md), with
 ``source = "teleop web"`` and the page's scenario. Its subscriber is a Rust FIFO read by a
 thread of its own, its writer another thread that flushes a chunk at least every 0.5 s, so the
@@ -24,8 +24,8 @@ from typing import Any
 
 import zenoh
 
-from shared.record.live import LiveRecording
 from shared.transport.keys import Keys
+from shared.transport.recorder import LiveRecording
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,6 @@
 """The web UI's replay controls: a time slider, play/pause and speed for a ``teleop replay`` player.
 
-A player (:class:`shared.record.replay.Player`) publishes its position on ``<prefix>/replay/clock``
+A player (:class:`shared.transport.player.Player`) publishes its position on ``<prefix>/replay/clock``
 (10 Hz) and obeys JSON puts on ``<prefix>/replay/control``. The page shows the Replay folder
 whenever such a clock arrives under its prefix and hides it two seconds after the last one; the
 controls only put commands (a put does not block), and the UI thread moves the slider to the

@@ -81,7 +81,7 @@ def check(joints: list[LlewellynGains], band_hz: float, delay_s: float) -> Llewe
 
 def gains_of(scenario) -> list[LlewellynGains]:  # noqa: ANN001 - a shared.scenario.Scenario
     """Per-joint diagonal gains of a scenario (its master and slave impedances, ``K_p``, ``K_f``)."""
-    from shared.teleop import make_robot, matrix
+    from shared.factory import make_robot, matrix
 
     robot = make_robot(scenario.master.robot, "master")
     n, task_dim = robot.n, robot.task_dim

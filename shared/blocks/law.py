@@ -4,7 +4,7 @@ A law is a pair of blocks, one per site, each with a typed state and a pure ``st
 block maps the master's state, the operator's force and the newest slave message to ``u_m``; the
 slave block maps the slave's measured position, estimated velocity/acceleration, measured contact
 force and the newest master message to ``u_s``. Neither knows the delay ``T``. The sites
-(:mod:`shared.teleop`) own everything else: plants, sensors, the estimator, the slave's safety
+(:mod:`shared.sites`) own everything else: plants, sensors, the estimator, the slave's safety
 (watchdog hold, velocity braking, torque limit), which apply to every law alike.
 
 ``tau_port`` is the torque the law's coupling to the remote side applies to its robot; the

@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 from dataclasses import asdict
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import msgspec
 from mcap.writer import CompressionType
@@ -24,10 +24,7 @@ from shared.analysis.series import MASTER_FIELDS, SLAVE_FIELDS, SLAVE_FLAGS
 from shared.messages import MasterState, SlaveState
 from shared.record.mcap_writer import RecordWriter, hosts, record_info, versions
 from shared.record.schema import struct_to_json, topic_name
-
-if TYPE_CHECKING:
-    from shared.experiment import Result
-    from shared.sweep import CaseResult
+from shared.results import Result
 
 MASTER_TOPIC, SLAVE_TOPIC = topic_name("master/state"), topic_name("slave/state")
 _MASTER, _SLAVE = msgspec.msgpack.Decoder(MasterState), msgspec.msgpack.Decoder(SlaveState)
@@ -55,7 +52,7 @@ def scenario_metadata(writer: RecordWriter, scenario: Any) -> None:
                                 "note": "for evaluation only: the controllers never read it"})
 
 
-def write_experiment_record(result: Result | CaseResult, path: str | Path) -> Path:
+def write_experiment_record(result: Result, path: str | Path) -> Path:
     """Write an in-process run (``teleop experiment``'s or one of ``teleop sweep``'s) as an MCAP record.
 
     Args:
@@ -65,7 +62,7 @@ def write_experiment_record(result: Result | CaseResult, path: str | Path) -> Pa
     sc, s = result.scenario, result.series
     # Written in one go into a temporary folder: no periodic flush needed, big chunks compress best.
     with RecordWriter(path, chunk_size=1024 * 1024, flush_interval=None, compression=CompressionType.ZSTD) as w:
-        kept = getattr(result, "messages", None)
+        kept = result.messages
         w.metadata("teleop", record_info("experiment", dt=sc.dt, steps=len(s.get("t", ())),
                                          note="every message of the run: seq = tick, t_send = simulated time"
                                          if kept is not None else "messages rebuilt from the run's series: "

@@ -27,8 +27,10 @@ import numpy as np
 from shared.analysis import figures, metrics
 from shared.analysis.outdir import atomic_files
 from shared.analysis.series import MASTER_FIELDS, Recorder
+from shared.analysis.summary import run_metrics
 from shared.messages import MasterState, SlaveState
 from shared.record.mcap_reader import Record, read_record
+from shared.results import jsonable  # the experiment's own rounding, so files compare equal
 
 
 class ReportError(ValueError):
@@ -92,23 +94,12 @@ def report(path: str | Path) -> tuple[dict[str, Any], dict[str, np.ndarray], dic
 
 
 def _experiment_report(rec: Record) -> tuple[dict[str, Any], dict[str, np.ndarray], dict[str, Any]]:
-    from shared.analysis import stability
-    from shared.teleop import matrix
-
     scenario = rec.scenario()
     if scenario is None:
         raise ReportError(f"{rec.path}: an experiment record without its scenario")
     series = experiment_series(rec)
-    n = series["q_m"].shape[1]
-    m = metrics.compute(series, K_p=matrix(scenario.slave.K_p, n, "slave.K_p"), delay_s=scenario.channel.delay,
-                        dt=scenario.dt)
-    # The same keys, in the same order, as shared.experiment.run.
-    rtf = rec.meta("experiment", "realtime_factor")
-    if rtf is not None:
-        m["realtime_factor"] = rtf
-    m["llewellyn"] = {k: v for k, v in stability.report_dict(scenario).items() if k in ("band_hz", "holds", "t_max_s")}
-    m["delay_s"] = scenario.channel.delay
-    m["steps"] = len(series["t"])
+    # The experiment's own function: the same keys, in the same order, as its metrics.json.
+    m = run_metrics(scenario, series, rec.meta("experiment", "realtime_factor"))
     fig = {"title": scenario.name, "delay_s": scenario.channel.delay, "dt": scenario.dt}
     return m, series, fig
 
@@ -138,8 +129,6 @@ def write_report(path: str | Path, out: str | Path) -> list[Path]:
 
     Each file is complete or absent: written into a temporary folder, then moved.
     """
-    from shared.experiment import jsonable  # the experiment's own rounding, so files compare equal
-
     m, series, fig = report(path)
     with atomic_files(out) as (tmp, written):
         (tmp / "metrics.json").write_text(json.dumps(jsonable(m), indent=2) + "\n")

@@ -4,7 +4,7 @@ With ``--clock lockstep`` no participant waits on a wall-clock deadline. The pro
 tells each site that step ``k`` is due and hands it, in the same message, the payloads its delay
 line releases for that site at ``t = k * dt``; the site steps once at that ``t`` and publishes its
 state as usual; the proxy waits for both states of ``k`` before step ``k + 1``. The order within a
-step is the in-process loop's (:meth:`shared.teleop.Teleop.step`): the master acts on what reached
+step is the in-process loop's (:meth:`shared.loop.Teleop.step`): the master acts on what reached
 it, then the slave on what reached it, so with ``T = 0`` the slave gets this step's master message.
 When the delay is positive nothing a site sends at ``k`` can be due at ``k``, so both sites step at
 once (one round trip per step instead of two).
@@ -28,7 +28,7 @@ from collections.abc import Callable
 import msgspec
 import zenoh
 
-from shared.transport.codec import DecodeError, peek_header
+from shared.codec import DecodeError, peek_header
 from shared.transport.publish import declare_control_publisher
 
 log = logging.getLogger("teleop.lockstep")

@@ -9,22 +9,15 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
 import sys
 import threading
 
 import zenoh
 
-from shared.transport.zenoh_cli import add_zenoh_arguments, config_from_args, keys_from_args
+from shared.transport.zenoh_cli import add_zenoh_arguments, config_from_args, install_stop_handlers, keys_from_args
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 log = logging.getLogger("teleop.router")
-
-
-def install_stop_handlers(stop: threading.Event) -> None:
-    """Set ``stop`` on SIGINT and SIGTERM (call from the main thread)."""
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
 
 
 def main(argv: list[str] | None = None) -> int:

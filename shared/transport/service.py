@@ -8,25 +8,24 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Protocol, TypeVar
 
 import msgspec
 import zenoh
 
+from shared.codec import DecodeError, DropCounter, encode
 from shared.scenario import Scenario, ScenarioError, load
 from shared.scenario_flags import add_override_flags, overrides_from
-from shared.transport.codec import DecodeError, DropCounter, encode
 from shared.transport.keys import Keys
 from shared.transport.lockstep import SiteClock, add_clock_argument, clock_from
 from shared.transport.publish import PayloadQueue, declare_control_publisher
 from shared.transport.rtloop import LoopStats, RtLoop, StatsWindow
-from shared.transport.zenoh_cli import add_zenoh_arguments, config_from_args, keys_from_args
+from shared.transport.zenoh_cli import add_zenoh_arguments, config_from_args, install_stop_handlers, keys_from_args
 
 log = logging.getLogger("teleop")
 
@@ -121,6 +120,29 @@ def feed(ctx: ServiceContext, inputs: list[tuple[float, bytes]], decode: Callabl
         counters[key] = counters.get(key, 0) + 1
 
 
+S = TypeVar("S")
+
+
+def configure(ctx: ServiceContext, queue: PayloadQueue, site: S, t: float, what: str) -> S:
+    """Apply every queued run-time setting to ``site`` (its ``configure``); returns the site to use.
+
+    A setting the site refuses (``ValueError``) is dropped and counted as ``config`` with its reason;
+    each applied one counts as ``configs``, and each that replaced the site (a reset, a new law) as
+    ``resets``.
+    """
+    for _, payload in drain(ctx, queue, what):
+        try:
+            new = site.configure(t, payload)  # type: ignore[attr-defined]
+        except ValueError as exc:
+            ctx.drops.drop("config", f"{what}: {exc}")
+            continue
+        ctx.counters["configs"] += 1
+        if new is not site:
+            ctx.counters["resets"] += 1
+        site = new
+    return site
+
+
 class SiteAdapter(Protocol):
     """What a site service supplies: its keys and one step of its site.
 
@@ -143,11 +165,6 @@ def service_parser(name: str, description: str) -> argparse.ArgumentParser:
     add_zenoh_arguments(ap, default_mode="peer")
     ap.add_argument("--log-level", default="INFO", help="logging level (default: %(default)s)")
     return ap
-
-
-def install_stop_handlers(stop: threading.Event) -> None:
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
 
 
 def run_service(name: str, args: argparse.Namespace, setup: Callable[[ServiceContext], SiteAdapter]) -> int:

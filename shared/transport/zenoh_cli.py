@@ -14,6 +14,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
+import threading
 
 import zenoh
 
@@ -89,3 +91,19 @@ def config_from_args(args: argparse.Namespace) -> zenoh.Config:
 def keys_from_args(args: argparse.Namespace) -> Keys:
     """The :class:`Keys` of ``--prefix``."""
     return Keys(args.prefix)
+
+
+def install_stop_handlers(stop: threading.Event, reasons: list[str] | None = None) -> None:
+    """Set ``stop`` on SIGINT and SIGTERM, appending the signal's name to ``reasons`` if given.
+
+    Call from the main thread (Python delivers signals there); every long-running program does,
+    so a Ctrl-C or a ``docker stop`` closes its session and files rather than killing it mid-write.
+    """
+
+    def handler(signum: int, _frame: object) -> None:
+        if reasons is not None:
+            reasons.append(signal.Signals(signum).name)
+        stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, handler)

@@ -13,9 +13,10 @@ from pathlib import Path
 import msgspec
 import numpy as np
 
+from shared.factory import CONTROLLERS
+from shared.loop import build
 from shared.messages import MasterState, SlaveState
 from shared.scenario import ScenarioError, builtin_names, load
-from shared.teleop import CONTROLLERS, build
 
 PATH = Path(__file__).resolve().parents[1] / "data" / "golden.npz"
 DURATION = 0.4  # s: long enough for the slave to leave its start-up hold and every law to act

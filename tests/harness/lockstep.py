@@ -14,9 +14,9 @@ from pathlib import Path
 
 import zenoh
 
+from shared.codec import encode
+from shared.loop import build
 from shared.scenario import Scenario, load
-from shared.teleop import build
-from shared.transport.codec import encode
 from shared.transport.keys import Keys
 from shared.transport.lockstep import SeqStream
 from tests.harness import procs

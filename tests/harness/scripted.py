@@ -10,8 +10,8 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
+from shared.codec import encode
 from shared.messages import MasterState
-from shared.transport.codec import encode
 from shared.transport.publish import declare_control_publisher
 from tests.harness.net import wait_for
 

@@ -18,10 +18,10 @@ import msgspec
 import numpy as np
 import pytest
 
+from shared.codec import encode
+from shared.loop import build
 from shared.messages import MasterState, SlaveState
 from shared.scenario import load
-from shared.teleop import build
-from shared.transport.codec import encode
 from shared.transport.keys import Keys
 
 K = Keys("teleop")

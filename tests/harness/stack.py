@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from shared.analysis import live
-from shared.transport.codec import slave_state_decoder
+from shared.codec import slave_state_decoder
+from shared.transport import live_metrics as live
 from shared.transport.keys import Keys
 from shared.transport.lockstep import SeqStream
 from tests.harness import procs

@@ -22,7 +22,7 @@ import numpy as np
 import zenoh
 
 from shared.analysis.series import SLAVE_FIELDS, SLAVE_FLAGS
-from shared.transport.codec import DecodeError, slave_state_decoder
+from shared.codec import DecodeError, slave_state_decoder
 
 
 class StreamRecorder:

@@ -1,7 +1,7 @@
 """``teleop``: one console script, one subcommand per program.
 
-Each subcommand lives in its own module with a ``main(argv) -> int``; they are imported lazily so
-that ``teleop stability`` does not pay for importing Zenoh or viser.
+Each subcommand is a ``main(argv) -> int`` (``module`` or ``module:function``); they are imported
+lazily so that ``teleop stability`` does not pay for importing Zenoh or viser.
 """
 
 from __future__ import annotations
@@ -16,15 +16,15 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "reproduce": ("shared.reproduce", "regenerate the paper's figures 3-14 and docs/results.md from simulation"),
     "sweep": ("shared.sweep", "controllers x delays x seeds in parallel: CSV and plots against delay"),
     "stability": ("shared.analysis.stability", "Llewellyn absolute stability check (eq. 39)"),
-    "demo": ("shared.demo", "router, master, slave, netem and web as processes on this machine"),
+    "demo": ("shared.cli.demo", "router, master, slave, netem and web as processes on this machine"),
     "master": ("master_app.service", "the master site service (1 kHz, over Zenoh)"),
     "slave": ("slave_app.service", "the slave site service (1 kHz, over Zenoh)"),
     "netem": ("netem.service", "the constant-delay proxy between master and slave"),
     "router": ("shared.transport.router", "a Zenoh router in Python"),
     "web": ("web.app", "the viser virtual operator and live visualizer"),
-    "record": ("shared.record.record_cmd", "record a distributed run's Zenoh streams into MCAP"),
-    "replay": ("shared.record.replay_cmd", "play an MCAP record into the web UI (slider, play/pause)"),
-    "report": ("shared.record.report_cmd", "metrics.json and figures from an MCAP record"),
+    "record": ("shared.cli.records:record_main", "record a distributed run's Zenoh streams into MCAP"),
+    "replay": ("shared.cli.records:replay_main", "play an MCAP record into the web UI (slider, play/pause)"),
+    "report": ("shared.cli.records:report_main", "metrics.json and figures from an MCAP record"),
 }
 
 
@@ -47,8 +47,8 @@ def main(argv: list[str] | None = None) -> int:
     if name not in COMMANDS:
         print(f"teleop: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
-    module = importlib.import_module(COMMANDS[name][0])
-    rc = int(module.main(rest) or 0)
+    module_name, _, function = COMMANDS[name][0].partition(":")
+    rc = int(getattr(importlib.import_module(module_name), function or "main")(rest) or 0)
     if name in LONG_RUNNING:
         # The program has closed its Zenoh session and files; what is left is interpreter teardown
         # (module garbage collection: 0.4-1 s with numba and Pinocchio loaded), which would make
@@ -59,6 +59,3 @@ def main(argv: list[str] | None = None) -> int:
         os._exit(rc)
     return rc
 
-
-if __name__ == "__main__":
-    sys.exit(main())

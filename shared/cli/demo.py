@@ -4,14 +4,13 @@ Each program runs as ``python -m shared.cli <command>`` in its own process group
 router on ``tcp/127.0.0.1:<port>``; their output is forwarded line by line as ``[master] ...``.
 Ctrl-C or SIGTERM stops them all (SIGTERM, then SIGKILL after a grace period, within 2 s); so does
 a child that dies unexpectedly, reported, with exit status 1. With ``--duration`` the demo stops
-after that many seconds and prints a summary measured from the streams (shared.analysis.live).
+after that many seconds and prints a summary measured from the streams (shared.transport.live_metrics).
 """
 
 from __future__ import annotations
 
 import argparse
 import ctypes
-import importlib.util
 import json
 import os
 import re
@@ -26,12 +25,13 @@ from dataclasses import dataclass
 import msgspec
 import zenoh
 
-from shared.analysis import live
 from shared.analysis.series import Recorder
 from shared.messages import MasterState, SlaveState
 from shared.scenario import Scenario, ScenarioError, load
+from shared.transport import live_metrics as live
 from shared.transport.keys import Keys
 from shared.transport.lockstep import SeqStream
+from shared.transport.zenoh_cli import install_stop_handlers
 
 # SIGTERM to SIGKILL. A service has closed its session ~10 ms after SIGTERM; what follows is the
 # interpreter's teardown (0.3-1 s on a loaded 2-core machine, module GC), harmless to cut short. 1 s
@@ -185,12 +185,9 @@ def main(argv: list[str] | None = None) -> int:
     endpoint = f"tcp/127.0.0.1:{port}"
     busy = f" (port {args.port} is busy)" if args.port and port != args.port else ""
     say("demo", f"router on {endpoint}{busy}")
-    web = not args.headless and importlib.util.find_spec("web.app") is not None
-    if not args.headless and not web:
-        say("demo", "web.app is not available yet: running headless")
+    web = not args.headless
     stop, reason = threading.Event(), []
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda s, _f: (reason.append(signal.Signals(s).name), stop.set()))
+    install_stop_handlers(stop, reason)
     children: list[Child] = []
     session: zenoh.Session | None = None
     try:
@@ -313,7 +310,8 @@ def run_lockstep(args: argparse.Namespace, scenario: Scenario, session: zenoh.Se
             for sub in subs:
                 sub.undeclare()
             # Imported here: only this summary needs the experiment's metrics (and their plotting imports).
-            from shared.experiment import jsonable, run_metrics, summary_line
+            from shared.analysis.summary import run_metrics, summary_line
+            from shared.results import jsonable
 
             m = run_metrics(scenario, lockstep_series(streams["master"].messages()[:steps],
                                                       streams["slave"].messages()[:steps], scenario.dt),

@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import signal
 import sys
 import threading
 import time
@@ -17,17 +16,12 @@ if TYPE_CHECKING:
     from shared.scenario import Scenario
 
 
-def _stop_on_signals(stop: threading.Event) -> None:
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-
-
 def record_main(argv: list[str] | None = None) -> int:
     """``teleop record --out FILE [--duration S] [zenoh flags]``."""
     import zenoh
 
-    from shared.record.live import LiveRecording
-    from shared.transport.zenoh_cli import add_zenoh_arguments, config_from_args, keys_from_args
+    from shared.transport.recorder import LiveRecording
+    from shared.transport.zenoh_cli import add_zenoh_arguments, config_from_args, install_stop_handlers, keys_from_args
 
     ap = argparse.ArgumentParser(prog="teleop record", description="Record a distributed run's Zenoh streams "
                                  "into an MCAP file (stops on Ctrl-C/SIGTERM or after --duration).")
@@ -55,7 +49,7 @@ def record_main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()
-    _stop_on_signals(stop)
+    install_stop_handlers(stop)
     # The receiver thread stamps receive times as soon as it holds the GIL: hand it over more often
     # than the default 5 ms while the writer thread converts and compresses.
     sys.setswitchinterval(0.0005)
@@ -88,9 +82,9 @@ def replay_main(argv: list[str] | None = None) -> int:
     import zenoh
 
     from shared.record.mcap_reader import read_record
-    from shared.record.replay import Player, default_topics, events_of
     from shared.scenario import ScenarioError
-    from shared.transport.zenoh_cli import add_zenoh_arguments, config_from_args, keys_from_args
+    from shared.transport.player import Player, default_topics, events_of
+    from shared.transport.zenoh_cli import add_zenoh_arguments, config_from_args, install_stop_handlers, keys_from_args
     from web.app import Page, add_page_arguments, page_argument_error
 
     ap = argparse.ArgumentParser(prog="teleop replay", description="Play a record onto Zenoh and show it in "
@@ -130,7 +124,7 @@ def replay_main(argv: list[str] | None = None) -> int:
         print(f"error: nothing to play in {args.file} (topics {', '.join(topics) or 'none'})", file=sys.stderr)
         return 1
     stop = threading.Event()
-    _stop_on_signals(stop)
+    install_stop_handlers(stop)
     with zenoh.open(conf) as session:
         page = None
         if scenario is not None:

@@ -1,0 +1,39 @@
+"""The metrics of a whole run (``metrics.json``) and the one line they are summed up in.
+
+One function for every producer of a run's metrics: ``teleop experiment``, ``teleop report`` of an
+experiment's record, and ``teleop demo --lockstep``, so their files compare equal.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from shared.analysis import metrics, stability
+from shared.factory import matrix
+from shared.scenario import Scenario
+
+
+def run_metrics(scenario: Scenario, series: dict[str, np.ndarray],
+                realtime_factor: float | None = None) -> dict[str, object]:
+    """The metrics of a run's series: the same for the in-process loop and a distributed lockstep
+    run of the same scenario, but for ``realtime_factor`` (left out when None)."""
+    n = series["q_m"].shape[1] if series["q_m"].ndim == 2 else 1
+    m = metrics.compute(series, K_p=matrix(scenario.slave.K_p, n, "slave.K_p"), delay_s=scenario.channel.delay,
+                        dt=scenario.dt)
+    if realtime_factor is not None:
+        m["realtime_factor"] = realtime_factor
+    m["llewellyn"] = {k: v for k, v in stability.report_dict(scenario).items() if k in ("band_hz", "holds", "t_max_s")}
+    m["delay_s"] = scenario.channel.delay
+    m["steps"] = len(series["t"])
+    return m
+
+
+def summary_line(name: str, m: dict) -> str:
+    """The one line a run's metrics are summed up in (``teleop experiment``, ``teleop demo --lockstep``)."""
+    return (f"{name}: tracking_nrmse {m['tracking_nrmse']:.4f}, "
+            f"velocity_rmse observer {_fmt(m['velocity_rmse_observer'])} vs fd {_fmt(m['velocity_rmse_fd'])} rad/s, "
+            f"{m['realtime_factor']:.1f}x real time")
+
+
+def _fmt(values: object) -> str:
+    return "[" + ", ".join(f"{v:.4f}" for v in values) + "]"  # type: ignore[union-attr]

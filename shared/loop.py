@@ -1,0 +1,52 @@
+"""The whole teleoperation loop in one process: both sites and both directions of the channel.
+
+``teleop experiment`` clocks :class:`Teleop` on simulated time; the services run one site each with
+Zenoh and the delay proxy in place of the :class:`shared.blocks.channel.DelayLine` pair.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from shared.blocks.channel import ChannelParams, DelayLine, direction
+from shared.messages import MasterState, SlaveState
+from shared.scenario import Scenario, ScenarioError
+from shared.sites import MasterSite, SlaveSite
+
+
+@dataclass
+class Teleop:
+    """Both sites and both directions of the channel (one delay ``T`` for both directions: docs/paper-reading.md)."""
+
+    master: MasterSite
+    slave: SlaveSite
+    down: DelayLine[MasterState]
+    up: DelayLine[SlaveState]
+
+    def step(self, t: float) -> tuple[MasterState, SlaveState]:
+        """One sample: the master acts on what reached it, then the slave on what reached it.
+
+        With ``T = 0`` the slave sees this tick's master message and the master sees the
+        slave's of the previous tick: the loop's one unavoidable sample of causality.
+        """
+        for _, s_msg in self.up.pop(t):
+            self.master.receive(t, s_msg)
+        m_msg = self.master.step(t)
+        self.down.push(t, m_msg)
+        for _, msg in self.down.pop(t):
+            self.slave.receive(t, msg)
+        s_msg = self.slave.step(t)
+        self.up.push(t, s_msg)
+        return m_msg, s_msg
+
+
+def build(scenario: Scenario) -> Teleop:
+    """The in-process loop of a scenario. Raises :class:`ScenarioError` for what cannot run."""
+    master, slave = MasterSite(scenario), SlaveSite(scenario)
+    if master.robot.n != slave.robot.n:
+        raise ScenarioError("slave.robot", slave.robot.name, f"has {slave.robot.n} joints, the master {master.robot.n}")
+    c = scenario.channel
+    params = ChannelParams(c.delay, c.jitter, c.loss, scenario.seed)
+    down = DelayLine[MasterState](direction(params, "down"))
+    up = DelayLine[SlaveState](direction(params, "up"))
+    return Teleop(master, slave, down, up)

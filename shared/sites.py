@@ -1,0 +1,340 @@
+"""The master site and the slave site: what runs at each end of the channel.
+
+Each site holds its blocks (:mod:`shared.factory` builds them from the scenario) and talks only in
+messages (:mod:`shared.messages`): ``receive``/``command``/``configure`` only take what arrived;
+``step`` is the only thing that advances its blocks. The in-process loop (:mod:`shared.loop`) and
+the services (``teleop master``, ``teleop slave``) run these same classes.
+
+The control law of both sites is the scenario's ``controller`` (:data:`shared.factory.CONTROLLERS`);
+the slave's safety (watchdog hold, velocity braking, torque limit) is the site's and applies to
+every law. A site's ``configure`` (``{"controller": "pd"}``) restarts it from rest with the new law.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared import robots
+from shared.blocks.environment import Wall
+from shared.blocks.law import Remote, SlaveOutput
+from shared.blocks.limits import limit_torque
+from shared.blocks.operator import Operator
+from shared.blocks.plant import Plant
+from shared.blocks.sensors import Encoder, ForceSensor
+from shared.config import parse_object
+from shared.factory import (
+    base_dir,
+    estimator_kind,
+    make_estimator,
+    make_master_law,
+    make_operator,
+    make_robot,
+    make_slave_law,
+    merge_tables,
+    vector,
+    with_controller,
+)
+from shared.messages import MasterState, OperatorCommand, SlaveState
+from shared.scenario import Scenario, ScenarioError
+from shared.seeds import stream_seed
+
+# --- the master site -----------------------------------------------------------------------------
+
+
+class MasterSite:
+    """Operator, master plant (eq. 1) and the master block of the scenario's control law (eq. 3
+    for ismc); talks only in messages."""
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.scenario = scenario
+        cfg = scenario.master
+        self.robot = make_robot(cfg.robot, "master", base_dir(scenario))
+        m = self.robot.task_dim
+        self.controller = make_master_law(scenario, self.robot)
+        self.xc = self.controller.initial_state()
+        self.plant = Plant(self.robot, scenario.dt)
+        self.operator = make_operator(scenario.operator, m)
+        self.x = self.plant.initial_state(np.asarray(cfg.robot.q0) if cfg.robot.q0 else None)
+        self.seq = 0
+        self._f_e_d = np.zeros(m)
+        self._remote: Remote | None = None
+        self._echo: tuple[int, float] = (-1, math.nan)
+
+    def receive(self, t: float, msg: SlaveState) -> bool:
+        """Take a slave message (the newest wins; older or repeated ones are ignored)."""
+        if msg.seq <= self._echo[0]:
+            return False
+        self._f_e_d = np.asarray(msg.f_e, float)
+        self._remote = Remote(np.asarray(msg.q, float), np.asarray(msg.dq_hat, float), self._f_e_d,
+                              np.asarray(msg.w, float), np.asarray(msg.e_in, float))
+        self._echo = (msg.seq, msg.t_send)
+        return True
+
+    def configure(self, t: float, payload: bytes | str) -> MasterSite:
+        """Apply run-time settings, JSON: ``{"controller": "pd", "reset": true}``.
+
+        Either key restarts the site from rest (a fresh site, the scenario's operator), with the
+        new control law for ``controller``; the message numbering goes on from this site's, so the
+        slave's freshness check (``seq`` must increase) takes the new stream at once.
+
+        Returns:
+            The site to use from now on (``self`` if nothing restarts it, e.g. ``{}``).
+
+        Raises:
+            ValueError: naming the setting; nothing changes then.
+        """
+        changes = parse_settings(payload, ("controller", "reset"))
+        scenario = self.scenario
+        if "controller" in changes:
+            scenario = with_controller(scenario, changes["controller"], self.robot.n)
+        if not (changes.get("reset") or "controller" in changes):
+            return self
+        fresh = MasterSite(scenario)
+        fresh.seq = self.seq
+        return fresh
+
+    def command(self, t: float, cmd: OperatorCommand) -> None:
+        """Switch the operator's signal from local time ``t`` on (called between ticks).
+
+        Raises:
+            ValueError: naming what is wrong (a target of the wrong size, ...); nothing changes.
+        """
+        changes: dict = {"kind": cmd.kind, "start_s": t, "stop_s": 0.0, "seed": cmd.seed,
+                         "frequency_hz": cmd.frequency_hz}
+        if cmd.target:
+            changes["target"] = tuple(cmd.target)
+        if cmd.amplitude:
+            changes["amplitude"] = tuple(cmd.amplitude)
+        if not cmd.frequency_hz > 0:
+            raise ValueError(f"frequency_hz = {cmd.frequency_hz!r}: must be > 0")
+        self.operator = Operator(dataclasses.replace(self.operator.params, **changes), self.robot.task_dim)
+
+    def step(self, t: float) -> MasterState:
+        r, x = self.robot, self.x
+        x_task, Jq = robots.kinematics(r, x.q)
+        f_h = self.operator.force(t, x_task, Jq @ x.dq)
+        self.xc, cmd = self.controller.step(self.xc, x.q, x.dq, x.ddq, f_h, Jq, self._remote)
+        msg = MasterState(
+            seq=self.seq, t_send=t, q=x.q, dq=x.dq, ddq=cmd.ddq_ref, tau_h=cmd.tau_h, tau_f=cmd.tau_f,
+            f_h=f_h, f_e_echo=self._f_e_d, u=cmd.u, echo_seq=self._echo[0], echo_t_send=self._echo[1],
+            w=cmd.w, e_in=cmd.e_in, e_out=cmd.e_out, tau_port=cmd.tau_port, f_fb=cmd.f_fb,
+        )
+        self.x = self.plant.step(x, cmd.u, cmd.tau_h)
+        self.seq += 1
+        return msg
+
+
+# --- the slave site ------------------------------------------------------------------------------
+
+
+@dataclass
+class SlaveCounters:
+    accepted: int = 0
+    stale: int = 0
+    holds: int = 0
+    jumps: int = 0  # refused: q too far from the last accepted one for the master time between them
+    ahead: int = 0  # refused: seq further ahead than a sender numbering one per tick could be
+    resyncs: int = 0  # a new sender's lower numbering taken after a hold
+
+
+class SlaveSite:
+    """Slave plant (eq. 2), wall, sensors, estimator, the slave block of the scenario's control law
+    (ISMC, eq. 8–11, for ismc), watchdog and limits.
+
+    Safety that holds whatever the controller computes: ``u_s`` is saturated at the torque
+    limit; above the velocity limit a braking torque takes over; when master messages stop for
+    ``watchdog_s`` the slave holds its position with damping and says so (``hold``), and when they
+    return the sliding-mode states restart from zero and the torque blends back over
+    ``RESUME_S``.
+    """
+
+    RESUME_S = 0.5
+    # Slack of the "seq ahead" rule: a burst of delayed messages may arrive faster than they were sent,
+    # by up to the channel's jitter; a restarted sender numbers from its wall clock (ms), never faster.
+    AHEAD_SLACK_S = 1.0
+
+    def __init__(self, scenario: Scenario) -> None:
+        self.scenario = scenario
+        cfg, dt = scenario.slave, scenario.dt
+        self.nominal = make_robot(cfg.robot, "slave", base_dir(scenario))
+        self.robot = robots.scaled(self.nominal, 1.0 + cfg.mass_mismatch) if cfg.mass_mismatch else self.nominal
+        n, m = self.robot.n, self.robot.task_dim
+        self.controller = make_slave_law(scenario, self.nominal)
+        self.plant = Plant(self.robot, dt)
+        self.estimator = make_estimator(scenario, estimator_kind(scenario), n)
+        self.baseline = make_estimator(scenario, "finite-difference", n)
+        self.encoder = Encoder(scenario.encoder, n, seed=stream_seed(scenario.seed, "encoder"))
+        self.force_sensor = ForceSensor(scenario.force_sensor, m, seed=stream_seed(scenario.seed, "force_sensor"))
+        try:
+            self.wall = Wall(scenario.wall, m)
+        except ValueError as exc:
+            raise ScenarioError("wall", list(scenario.wall.normal), str(exc)) from None
+        self.tau_max = vector(cfg.torque_limit, n, "slave.torque_limit")
+        self.v_max = vector(cfg.velocity_limit, n, "slave.velocity_limit")
+        self.K_v = self.tau_max / (0.1 * self.v_max)  # full braking torque at 10 % over the limit
+        self.x = self.plant.initial_state(np.asarray(cfg.robot.q0) if cfg.robot.q0 else None)
+        y0 = self.encoder.measure(self.x.q)
+        self.xe = self.estimator.initial_state(y0)
+        self.xb = self.baseline.initial_state(y0)
+        self.xc = self.controller.initial_state(y0)
+        self.seq = 0
+        self.counters = SlaveCounters()
+        self.hold = True
+        self._q_hold = self.x.q.copy()
+        self._resume_t = -math.inf
+        self._ref: MasterState | None = None
+        self._last_rx = -math.inf
+        self._q_cmd: np.ndarray | None = None  # the rate-limited reference actually tracked
+        self._resync: tuple[int, float] | None = None  # (seq, first arrival) of a run refused as stale
+        self._zero_n = np.zeros(n)
+        self._out = SlaveOutput(self._zero_n, self._q_hold, self._zero_n, self._zero_n, self._zero_n)
+
+    def _hold_torque(self, y: np.ndarray, dq: np.ndarray) -> np.ndarray:
+        # A spring to where the slave stopped, damping, and the nominal bias torque.
+        cfg = self.scenario.slave
+        return robots.h(self.nominal, y, dq) + cfg.hold_stiffness * (self._q_hold - y) - cfg.hold_damping * dq
+
+    def receive(self, t: float, msg: MasterState) -> bool:
+        """Take a master message received at local time ``t``.
+
+        Refused (and counted): a stale or repeated ``seq``; a ``seq`` further ahead than a sender
+        numbering one per tick could be (``ahead``); a ``q`` further from the last accepted one than
+        ``v_max`` allows in the master time between them plus the watchdog's slack (``jumps``).
+        While holding, a run of increasing messages below the last accepted ``seq`` that lasts
+        ``watchdog_s`` is a new sender (restarted with a clock behind): it is taken (``resyncs``).
+        """
+        ref, dt, wd = self._ref, self.scenario.dt, self.scenario.slave.watchdog_s
+        if ref is not None and msg.seq <= ref.seq:
+            run = self._resync
+            if not (self.hold and t - self._last_rx > wd and run is not None and msg.seq > run[0]
+                    and t - run[1] >= wd):
+                self.counters.stale += 1
+                if self.hold and t - self._last_rx > wd:
+                    self._resync = (msg.seq, t if run is None or msg.seq <= run[0] else run[1])
+                return False
+            self.counters.resyncs += 1
+        elif ref is not None and not (self.hold and t - self._last_rx > wd):
+            # Only while the link is live: after the watchdog has given up on the old stream, a
+            # restarted master numbers from its wall clock, which may be far ahead of a slow old one's
+            # tick count, and the reference is rate-limited from where the slave stopped anyway.
+            # Master time between the two, from its tick count: no clock of the sender's involved.
+            elapsed = (msg.seq - ref.seq) * dt
+            if elapsed > (t - self._last_rx) + self.AHEAD_SLACK_S:
+                self.counters.ahead += 1
+                return False
+            if np.any(np.abs(np.asarray(msg.q, float) - np.asarray(ref.q, float)) > self.v_max * (elapsed + wd)):
+                self.counters.jumps += 1
+                return False
+        self._ref, self._last_rx, self._resync = msg, t, None
+        self.counters.accepted += 1
+        return True
+
+    def configure(self, t: float, payload: bytes | str) -> SlaveSite:
+        """Apply run-time settings, JSON: ``{"wall": {...}, "observer": "...", "controller": "...",
+        "reset": true}``.
+
+        ``wall`` and ``observer`` change the running site (a new estimator starts from the current
+        measurement). ``controller`` and ``reset`` restart it from rest with the merged scenario,
+        the new law for ``controller``: holding until the master's next message, then blending
+        in over :attr:`RESUME_S`, and numbering its messages on from this site's ``seq``.
+
+        Returns:
+            The site to use from now on (a fresh one after ``reset`` or ``controller``).
+
+        Raises:
+            ValueError: naming the setting; nothing changes then.
+        """
+        changes = parse_settings(payload, ("controller", "observer", "reset", "wall"))
+        data = {"wall": changes["wall"]} if "wall" in changes else {}
+        if "observer" in changes:
+            data["observer"] = {"kind": changes["observer"]}
+        merged = merge_tables(self.scenario, data)
+        if "controller" in changes:
+            merged = with_controller(merged, changes["controller"], self.robot.n)
+        wall = Wall(merged.wall, self.robot.task_dim) if "wall" in changes else self.wall
+        if changes.get("reset") or "controller" in changes:
+            fresh = SlaveSite(merged)
+            fresh.seq = self.seq
+            return fresh
+        self.scenario, self.wall = merged, wall
+        if "observer" in changes:
+            self.estimator = make_estimator(merged, estimator_kind(merged), self.robot.n)
+            self.xe = self.estimator.initial_state(self.encoder.measure(self.x.q))
+        return self
+
+    def step(self, t: float) -> SlaveState:
+        r, x, cfg = self.robot, self.x, self.scenario.slave
+        x_task, Jq = robots.kinematics(r, x.q)
+        f_e_true = self.wall.force(x_task, Jq, x.dq)
+        y = self.encoder.measure(x.q)
+        f_e = self.force_sensor.measure(f_e_true)
+        self.xe, est = self.estimator.step(self.xe, y)
+        self.xb, base = self.baseline.step(self.xb, y)
+
+        ref = self._ref
+        lost = ref is None or t - self._last_rx > cfg.watchdog_s
+        if lost and not self.hold:
+            self.hold, self._q_hold = True, y.copy()
+            self.counters.holds += 1
+        elif not lost and self.hold:
+            self.hold, self._resume_t = False, t
+            self.xc = self.controller.restart(self.xc, y)
+        if self.hold:
+            # The law does not run; what it last reported (energies, waves) is kept, the torque
+            # and the port torque are the hold's.
+            u = self._hold_torque(y, est.dq)
+            out = self._out._replace(u=u, q_ref=self._q_hold, tau_port=self._zero_n, I_e=self._zero_n)
+        else:
+            assert ref is not None
+            # Maximum commanded velocity: the tracked reference moves towards the master's at most
+            # v_max·dt per tick, starting after a hold from where the slave stopped.
+            q_m, dq_m, ddq_m = np.asarray(ref.q, float), np.asarray(ref.dq, float), np.asarray(ref.ddq, float)
+            if self._q_cmd is None or self._resume_t == t:
+                self._q_cmd = y.copy() if self._resume_t == t else q_m.copy()
+            lim = self.v_max * self.scenario.dt
+            step = np.clip(q_m - self._q_cmd, -lim, lim)
+            if np.any(np.abs(q_m - self._q_cmd) > lim):
+                dq_m, ddq_m = step / self.scenario.dt, np.zeros_like(ddq_m)
+            self._q_cmd = self._q_cmd + step
+            remote = Remote(self._q_cmd, dq_m, np.asarray(ref.f_e_echo), np.asarray(ref.w),
+                            np.asarray(ref.e_in), ddq_m, np.asarray(ref.tau_h), np.asarray(ref.tau_f))
+            self.xc, out = self.controller.step(self.xc, y, est.dq, est.ddq, f_e, remote)
+            u = out.u
+            blend = (t - self._resume_t) / self.RESUME_S
+            if blend < 1.0:
+                u = blend * u + (1.0 - blend) * self._hold_torque(y, est.dq)
+        self._out = out
+        # The safety every law gets: braking above the velocity limit, then the torque limit.
+        u = limit_torque(u, est.dq, self.v_max, self.K_v, self.tau_max)
+
+        msg = SlaveState(
+            seq=self.seq, t_send=t, q=y, f_e=f_e, hold=self.hold, q_ref=out.q_ref, dq_hat=est.dq,
+            ddq_hat=est.ddq, dq_fd=base.dq, u=u, I_e=out.I_e, Omega=out.Omega,
+            observer_converged=est.converged, eval_q=x.q,
+            eval_dq=x.dq, eval_ddq=x.ddq, eval_f_e=f_e_true,
+            echo_seq=ref.seq if ref is not None else -1,
+            echo_t_send=ref.t_send if ref is not None else math.nan,
+            w=out.w, e_in=out.e_in, e_out=out.e_out, tau_port=out.tau_port,
+        )
+        self.x = self.plant.step(x, u, -(Jq.T @ f_e_true))
+        self.seq += 1
+        return msg
+
+
+def parse_settings(payload: bytes | str, known: tuple[str, ...]) -> dict:
+    """A site's run-time settings: a JSON object of ``known`` keys, ``reset`` true or false.
+
+    Only the envelope is checked here; each value is validated by the scenario's own rules
+    (:func:`shared.factory.merge_tables`, :func:`shared.factory.with_controller`) when it is applied.
+
+    Raises:
+        ValueError: naming what is wrong (``config.<key>`` for a key).
+    """
+    changes = parse_object(payload, known, "config")
+    if not isinstance(changes.get("reset", False), bool):
+        raise ValueError(f"config.reset = {changes['reset']!r}: must be true or false")
+    return changes

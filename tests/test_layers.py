@@ -1,0 +1,144 @@
+"""The import graph: every module imports only from its own layer or the layers below, and no
+import, lazy or under ``TYPE_CHECKING`` included, closes a cycle (docs/architecture.md)."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("shared", "master_app", "slave_app", "netem", "web")
+
+# Lowest first. A module belongs to the layer of its longest matching prefix.
+LAYERS: list[tuple[str, tuple[str, ...]]] = [
+    ("base", ("shared", "shared.constraints", "shared.seeds", "shared.robots", "shared.messages", "shared.codec",
+              "shared.config")),
+    ("blocks", ("shared.blocks",)),
+    ("sites", ("shared.scenario", "shared.scenario_flags", "shared.factory", "shared.sites")),
+    ("loop", ("shared.loop", "shared.results")),
+    ("analysis", ("shared.analysis",)),
+    ("records", ("shared.record",)),
+    ("experiment", ("shared.experiment", "shared.sweep", "shared.reproduce")),
+    ("transport", ("shared.transport",)),
+    ("services", ("master_app", "slave_app", "netem", "web")),
+    ("cli", ("shared.cli",)),
+]
+
+
+def modules() -> dict[str, Path]:
+    out = {}
+    for pkg in PACKAGES:
+        for path in (ROOT / pkg).rglob("*.py"):
+            parts = path.relative_to(ROOT).with_suffix("").parts
+            name = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+            out[name] = path
+    return out
+
+
+def layer_of(module: str) -> int:
+    best, rank = -1, -1
+    for i, (_, prefixes) in enumerate(LAYERS):
+        for p in prefixes:
+            if (module == p or module.startswith(p + ".")) and len(p) > best:
+                best, rank = len(p), i
+    if rank < 0:
+        raise AssertionError(f"{module}: in no layer of LAYERS")
+    return rank
+
+
+def imports_of(name: str, path: Path, known: dict[str, Path]) -> set[str]:
+    """Every project module ``path`` imports anywhere in it (function bodies, ``TYPE_CHECKING``)."""
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    found: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            found |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")[: len(package.split(".")) - node.level + 1]
+                mod = ".".join(base + ([node.module] if node.module else []))
+            else:
+                mod = node.module or ""
+            found.add(mod)
+            found |= {f"{mod}.{a.name}" for a in node.names}  # ``from pkg import module``
+    out = set()
+    for mod in found:
+        while mod and mod not in known:
+            mod = mod.rpartition(".")[0]
+        # A package's (empty) ``__init__`` imported on the way to a module is not an edge.
+        if mod and mod != name and not (mod in PACKAGES or known[mod].name == "__init__.py" and name.startswith(mod + ".")):
+            out.add(mod)
+    return out
+
+
+def graph() -> dict[str, set[str]]:
+    known = modules()
+    return {name: imports_of(name, path, known) for name, path in known.items()}
+
+
+def upward(g: dict[str, set[str]]) -> list[str]:
+    return [f"{a} ({LAYERS[layer_of(a)][0]}) imports {b} ({LAYERS[layer_of(b)][0]})"
+            for a, deps in sorted(g.items()) for b in sorted(deps) if layer_of(b) > layer_of(a)]
+
+
+def cycles(g: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components with more than one module (Tarjan)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on: set[str] = set()
+    out: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on.add(v)
+        for w in g.get(v, ()):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(g):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_every_module_has_a_layer() -> None:
+    for name in modules():
+        layer_of(name)
+
+
+def test_no_module_imports_from_a_layer_above_its_own() -> None:
+    assert upward(graph()) == []
+
+
+def test_no_import_cycle() -> None:
+    assert cycles(graph()) == []
+
+
+@pytest.mark.parametrize("edge", [("shared.blocks.observer", "shared.sites"), ("shared.sites", "web.app")])
+def test_the_check_sees_an_upward_import(edge: tuple[str, str]) -> None:
+    g = graph()
+    g[edge[0]] = g[edge[0]] | {edge[1]}
+    assert any(line.startswith(f"{edge[0]} (") and f"imports {edge[1]} (" in line for line in upward(g))
+
+
+def test_the_check_sees_a_cycle_within_a_layer() -> None:
+    g = graph()
+    g["shared.factory"] = g["shared.factory"] | {"shared.sites"}
+    assert ["shared.factory", "shared.sites"] in cycles(g)
