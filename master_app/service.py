@@ -26,12 +26,16 @@ class MasterAdapter:
         self.site.seq = first_seq()
         n, m = self.site.robot.n, self.site.robot.task_dim
         self.input_key, self.output_key = ctx.keys.link_slave_state, ctx.keys.master_state
+        self.evaluation_key: str | None = None  # the master's state is its truth: nothing kept apart
         self.commands = PayloadQueue(ctx.session, ctx.keys.operator_command, maxlen=64)
         self.configs = PayloadQueue(ctx.session, ctx.keys.master_config, maxlen=16)
         self.decode_slave = slave_state_decoder(n, m).decode
         self.decode_command = operator_command_decoder(m).decode
         ctx.counters.update(published=0, slave_accepted=0, slave_stale=0, commands=0, configs=0, resets=0)
         ctx.info["controller"] = self.site.scenario.controller
+
+    def evaluation(self) -> None:
+        return None
 
     def step(self, t: float, inputs: list[tuple[float, bytes]], seq: int | None) -> MasterState:
         ctx, counters = self.ctx, self.ctx.counters

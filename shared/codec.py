@@ -22,7 +22,7 @@ from typing import Any, Generic, TypeVar
 import msgspec
 import numpy as np
 
-from shared.messages import SCHEMA_VERSION, MasterState, OperatorCommand, SlaveState
+from shared.messages import SCHEMA_VERSION, MasterState, OperatorCommand, SlaveState, SlaveTruth
 
 M = TypeVar("M", bound=msgspec.Struct)
 _isfinite = math.isfinite
@@ -78,7 +78,7 @@ def peek_header(payload: bytes) -> Header:
 
 
 # Vectors in task space (forces, targets); every other vector is in joint space.
-TASK_FIELDS = frozenset({"f_h", "f_e_echo", "f_e", "eval_f_e", "target", "amplitude"})
+TASK_FIELDS = frozenset({"f_h", "f_e_echo", "f_e", "target", "amplitude"})
 
 
 class MessageDecoder(Generic[M]):
@@ -144,6 +144,11 @@ def master_state_decoder(n: int | None = None, m: int | None = None) -> MessageD
 def slave_state_decoder(n: int | None = None, m: int | None = None) -> MessageDecoder[SlaveState]:
     """Decoder of ``SlaveState`` with ``n`` joints and task dimension ``m`` (default ``n``)."""
     return MessageDecoder(SlaveState, n, m)
+
+
+def slave_truth_decoder(n: int | None = None, m: int | None = None) -> MessageDecoder[SlaveTruth]:
+    """Decoder of ``SlaveTruth`` with ``n`` joints and task dimension ``m`` (default ``n``)."""
+    return MessageDecoder(SlaveTruth, n, m)
 
 
 def operator_command_decoder(n: int | None = None) -> MessageDecoder[OperatorCommand]:

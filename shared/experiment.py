@@ -52,7 +52,7 @@ def run(*, scenario: Scenario, progress: bool = False, keep_messages: bool = Fal
     loop = build(scenario)
     dt, steps = scenario.dt, int(round(scenario.duration / scenario.dt))
     rec = recorder()
-    messages: list[tuple[bytes, bytes]] | None = [] if keep_messages else None
+    messages: list[tuple[bytes, bytes, bytes]] | None = [] if keep_messages else None
     ticks = tqdm(range(steps), desc=scenario.name, unit="step", unit_scale=True, disable=not progress,
                  mininterval=0.5, file=sys.stderr)
     wall0 = time.perf_counter()
@@ -72,13 +72,13 @@ def run(*, scenario: Scenario, progress: bool = False, keep_messages: bool = Fal
 
 
 def _loop(loop: Teleop, ticks: Iterable[int], rec: Recorder, dt: float,
-          messages: list[tuple[bytes, bytes]] | None) -> None:
+          messages: list[tuple[bytes, bytes, bytes]] | None) -> None:
     for k in ticks:
         t = k * dt
-        m_msg, s_msg = loop.step(t)
-        rec.add(t, m_msg, s_msg)
+        m_msg, s_msg, truth = loop.step(t)
+        rec.add(t, m_msg, s_msg, truth)
         if messages is not None:
-            messages.append((encode(m_msg), encode(s_msg)))
+            messages.append((encode(m_msg), encode(s_msg), encode(truth)))
         if (k + 1) % Recorder.CHUNK == 0 and (bad := first_nonfinite(rec.last_chunk())):
             _raise_nonfinite(bad, k + 1 - Recorder.CHUNK, dt)
 

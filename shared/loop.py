@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from shared.blocks.channel import ChannelParams, DelayLine, direction
-from shared.messages import MasterState, SlaveState
+from shared.messages import MasterState, SlaveState, SlaveTruth
 from shared.scenario import Scenario, ScenarioError
 from shared.sites import MasterSite, SlaveSite
 
@@ -23,8 +23,11 @@ class Teleop:
     down: DelayLine[MasterState]
     up: DelayLine[SlaveState]
 
-    def step(self, t: float) -> tuple[MasterState, SlaveState]:
+    def step(self, t: float) -> tuple[MasterState, SlaveState, SlaveTruth]:
         """One sample: the master acts on what reached it, then the slave on what reached it.
+
+        Returns the two sites' messages and the slave's ground truth of this tick (which never
+        enters the channel).
 
         With ``T = 0`` the slave sees this tick's master message and the master sees the
         slave's of the previous tick: the loop's one unavoidable sample of causality.
@@ -37,7 +40,8 @@ class Teleop:
             self.slave.receive(t, msg)
         s_msg = self.slave.step(t)
         self.up.push(t, s_msg)
-        return m_msg, s_msg
+        assert self.slave.truth is not None
+        return m_msg, s_msg, self.slave.truth
 
 
 def build(scenario: Scenario) -> Teleop:

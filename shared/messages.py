@@ -2,7 +2,10 @@
 
 The same structs travel in process (``teleop experiment``, fields hold numpy arrays) and over
 Zenoh (encoded with msgpack, fields become lists). As in Drake's hardware_sim, the line between
-simulation and hardware is this message bus: a real driver would publish exactly these fields.
+simulation and hardware is this message bus: :class:`MasterState` and :class:`SlaveState` hold
+what a real master and slave could publish (measurements, the controller's own signals); the
+simulator's ground truth travels apart, as :class:`SlaveTruth` on an evaluation stream of its own,
+which no controller and no proxy reads.
 
 Every message carries ``version``, a sequence number ``seq`` and the sender's clock ``t_send``.
 The ``echo_*`` fields let a site measure the round trip on its own clock, so no clock
@@ -17,7 +20,8 @@ from typing import Literal
 
 import msgspec
 
-SCHEMA_VERSION = 1
+# 2: the slave's ground truth (eval_q, ...) left SlaveState for SlaveTruth.
+SCHEMA_VERSION = 2
 
 Vector = Sequence[float]
 
@@ -69,8 +73,8 @@ class MasterState(msgspec.Struct, kw_only=True, array_like=True):
 class SlaveState(msgspec.Struct, kw_only=True, array_like=True):
     """Published by the slave site every tick (key ``<prefix>/slave/state``).
 
-    The first group is what the master needs; ``eval_*`` fields are the simulator's truth and
-    the controller's internals, published for evaluation only (no controller reads them).
+    What a real slave could publish: its measurements, what its controller tracked and computed.
+    The master reads ``q``, ``dq_hat``, ``f_e`` and the echo; the rest is for plots and records.
 
     Attributes:
         q: Measured (encoder) joint position.
@@ -82,7 +86,6 @@ class SlaveState(msgspec.Struct, kw_only=True, array_like=True):
         u: Slave joint torque applied (after saturation).
         I_e, Omega: Impedance residual (eq. 7) and integral sliding variable (eq. 11).
         observer_converged: The observer's gates of eq. 42 are all on.
-        eval_q, eval_dq, eval_ddq, eval_f_e: The simulator's true state and contact force.
         w: Wave variable ``v_s`` sent back to the master (``wave``; empty otherwise).
         e_in, e_out: Energy the slave has put into / taken out of the channel, per joint (``tdpa``).
         tau_port: Torque the channel's coupling applied to the slave this tick (N m).
@@ -102,16 +105,32 @@ class SlaveState(msgspec.Struct, kw_only=True, array_like=True):
     I_e: Vector
     Omega: Vector
     observer_converged: bool = True
-    eval_q: Vector
-    eval_dq: Vector
-    eval_ddq: Vector
-    eval_f_e: Vector
     echo_seq: int = -1
     echo_t_send: float = math.nan
     w: Vector = ()
     e_in: Vector = ()
     e_out: Vector = ()
     tau_port: Vector = ()
+
+
+class SlaveTruth(msgspec.Struct, kw_only=True, array_like=True):
+    """The simulator's ground truth at the slave, for evaluation only (key ``<prefix>/slave/truth``).
+
+    No real robot publishes this: it is what the metrics and plots judge the slave's measurements
+    and estimates against. ``seq`` and ``t_send`` are those of the :class:`SlaveState` of the same tick.
+
+    Attributes:
+        q, dq, ddq: The slave's true joint position, velocity, acceleration.
+        f_e: The true contact force in task space (the force sensor measures it with noise).
+    """
+
+    version: int = SCHEMA_VERSION
+    seq: int
+    t_send: float
+    q: Vector
+    dq: Vector
+    ddq: Vector
+    f_e: Vector
 
 
 SignalKind = Literal["off", "coupling", "sine", "random", "step", "chirp"]

@@ -35,7 +35,7 @@ class Result:
         scenario: What ran.
         series: Named arrays, one row per tick (:class:`shared.analysis.series.Recorder`).
         metrics: What ``metrics.json`` holds.
-        messages: Every tick's (master, slave) messages as the services encode them (``keep_messages``),
+        messages: Every tick's (master, slave, slave truth) messages as the services encode them (``keep_messages``),
             for a record with every field of every message; None: a record rebuilds them from the series.
         error: Why the run stopped early (a non-finite value); empty for a run that reached its end.
     """
@@ -43,7 +43,7 @@ class Result:
     scenario: Scenario
     series: dict[str, np.ndarray]
     metrics: dict[str, object]
-    messages: list[tuple[bytes, bytes]] | None = None
+    messages: list[tuple[bytes, bytes, bytes]] | None = None
     error: str = ""
 
 

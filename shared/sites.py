@@ -38,7 +38,7 @@ from shared.factory import (
     vector,
     with_controller,
 )
-from shared.messages import MasterState, OperatorCommand, SlaveState
+from shared.messages import MasterState, OperatorCommand, SlaveState, SlaveTruth
 from shared.scenario import Scenario, ScenarioError
 from shared.seeds import stream_seed
 
@@ -192,6 +192,8 @@ class SlaveSite:
         self._resync: tuple[int, float] | None = None  # (seq, first arrival) of a run refused as stale
         self._zero_n = np.zeros(n)
         self._out = SlaveOutput(self._zero_n, self._q_hold, self._zero_n, self._zero_n, self._zero_n)
+        #: The ground truth of the last :meth:`step` (its evaluation output; None before the first).
+        self.truth: SlaveTruth | None = None
 
     def _hold_torque(self, y: np.ndarray, dq: np.ndarray) -> np.ndarray:
         # A spring to where the slave stopped, damping, and the nominal bias torque.
@@ -267,6 +269,8 @@ class SlaveSite:
         return self
 
     def step(self, t: float) -> SlaveState:
+        """One tick at site time ``t``: the message a real slave would publish; the simulator's
+        truth of the same tick is left in :attr:`truth`."""
         r, x, cfg = self.robot, self.x, self.scenario.slave
         x_task, Jq = robots.kinematics(r, x.q)
         f_e_true = self.wall.force(x_task, Jq, x.dq)
@@ -314,12 +318,13 @@ class SlaveSite:
         msg = SlaveState(
             seq=self.seq, t_send=t, q=y, f_e=f_e, hold=self.hold, q_ref=out.q_ref, dq_hat=est.dq,
             ddq_hat=est.ddq, dq_fd=base.dq, u=u, I_e=out.I_e, Omega=out.Omega,
-            observer_converged=est.converged, eval_q=x.q,
-            eval_dq=x.dq, eval_ddq=x.ddq, eval_f_e=f_e_true,
+            observer_converged=est.converged,
             echo_seq=ref.seq if ref is not None else -1,
             echo_t_send=ref.t_send if ref is not None else math.nan,
             w=out.w, e_in=out.e_in, e_out=out.e_out, tau_port=out.tau_port,
         )
+        # The simulator's truth, kept off the message a real slave would send (an output of its own).
+        self.truth = SlaveTruth(seq=self.seq, t_send=t, q=x.q, dq=x.dq, ddq=x.ddq, f_e=f_e_true)
         self.x = self.plant.step(x, u, -(Jq.T @ f_e_true))
         self.seq += 1
         return msg

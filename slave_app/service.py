@@ -13,7 +13,7 @@ import sys
 
 from shared.codec import master_state_decoder
 from shared.factory import estimator_kind
-from shared.messages import SlaveState
+from shared.messages import SlaveState, SlaveTruth
 from shared.sites import SlaveSite
 from shared.transport.publish import PayloadQueue
 from shared.transport.service import ServiceContext, configure, feed, first_seq, run_service, service_parser
@@ -26,6 +26,8 @@ class SlaveAdapter:
         self.ctx, self.site = ctx, SlaveSite(ctx.scenario)
         self.site.seq = first_seq()
         self.input_key, self.output_key = ctx.keys.link_master_state, ctx.keys.slave_state
+        # The simulator's truth, on a stream of its own (a real slave's driver would have none).
+        self.evaluation_key: str | None = ctx.keys.slave_truth
         self.configs = PayloadQueue(ctx.session, ctx.keys.slave_config, maxlen=64)
         self.decode_master = master_state_decoder(self.site.robot.n, self.site.robot.task_dim).decode
         ctx.counters.update(published=0, master_accepted=0, master_stale=0, holds=0, configs=0, resets=0)
@@ -34,6 +36,9 @@ class SlaveAdapter:
     def _report(self) -> None:
         sc = self.site.scenario
         self.ctx.info.update(controller=sc.controller, observer=estimator_kind(sc))
+
+    def evaluation(self) -> SlaveTruth | None:
+        return self.site.truth
 
     def step(self, t: float, inputs: list[tuple[float, bytes]], seq: int | None) -> SlaveState:
         ctx, counters = self.ctx, self.ctx.counters

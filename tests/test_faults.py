@@ -119,7 +119,7 @@ class TestKill9Lockstep:
             # The restarted slave starts from the scenario's initial state at the step it was handed,
             # with that step's inputs (the proxy hands them again): it takes the master's at once.
             k = done["slave"]
-            assert ss[k].eval_q == SlaveSite(SC).x.q.tolist() and not ss[k].hold and ss[k].echo_seq == k - D
+            assert ss[k].q == SlaveSite(SC).step(0.0).q.tolist() and not ss[k].hold and ss[k].echo_seq == k - D
         if victim == "master":
             # The restarted master starts at rest at the step it was handed, with that step's inputs.
             k = done["master"]

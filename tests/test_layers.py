@@ -68,7 +68,8 @@ def imports_of(name: str, path: Path, known: dict[str, Path]) -> set[str]:
         while mod and mod not in known:
             mod = mod.rpartition(".")[0]
         # A package's (empty) ``__init__`` imported on the way to a module is not an edge.
-        if mod and mod != name and not (mod in PACKAGES or known[mod].name == "__init__.py" and name.startswith(mod + ".")):
+        parent = known.get(mod) is not None and known[mod].name == "__init__.py" and name.startswith(mod + ".")
+        if mod and mod != name and mod not in PACKAGES and not parent:
             out.add(mod)
     return out
 

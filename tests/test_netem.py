@@ -33,8 +33,7 @@ def master(seq: int) -> MasterState:
 
 
 def slave(seq: int) -> SlaveState:
-    names = ["q", "f_e", "q_ref", "dq_hat", "ddq_hat", "dq_fd", "u", "I_e", "Omega",
-             "eval_q", "eval_dq", "eval_ddq", "eval_f_e"]
+    names = ["q", "f_e", "q_ref", "dq_hat", "ddq_hat", "dq_fd", "u", "I_e", "Omega"]
     return SlaveState(seq=seq, t_send=time.time(), **dict.fromkeys(names, Z2))
 
 

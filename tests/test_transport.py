@@ -30,7 +30,7 @@ from shared.codec import (
     operator_command_decoder,
     peek_header,
 )
-from shared.messages import MasterState, OperatorCommand, SlaveState
+from shared.messages import SCHEMA_VERSION, MasterState, OperatorCommand, SlaveState
 from shared.transport.keys import Keys
 from shared.transport.publish import LatestValue, PayloadQueue, declare_control_publisher, stats_publisher
 from shared.transport.rtloop import LoopStats, RtLoop, percentiles
@@ -88,7 +88,7 @@ def test_codec_roundtrip_numpy_and_header() -> None:
     assert d.seq == 7 and list(d.q) == [0.5, -1.25] and list(d.f_h) == [2.0, 3.0]
     assert math.isnan(d.echo_t_send)
     h = peek_header(b)
-    assert (h.version, h.seq, h.t_send) == (1, 7, m.t_send)
+    assert (h.version, h.seq, h.t_send) == (SCHEMA_VERSION, 7, m.t_send)
     # Empty task-space vectors are allowed where that is the default ("off" command).
     cmd = OperatorCommand(seq=1, t_send=1.0)
     assert operator_command_decoder(3).decode(encode(cmd)).kind == "off"
@@ -96,8 +96,7 @@ def test_codec_roundtrip_numpy_and_header() -> None:
 
 def _slave_bytes() -> bytes:
     z = [0.0, 0.0]
-    vec = dict.fromkeys(["q", "f_e", "q_ref", "dq_hat", "ddq_hat", "dq_fd", "u", "I_e", "Omega",
-                         "eval_q", "eval_dq", "eval_ddq", "eval_f_e"], z)
+    vec = dict.fromkeys(["q", "f_e", "q_ref", "dq_hat", "ddq_hat", "dq_fd", "u", "I_e", "Omega"], z)
     return encode(SlaveState(seq=1, t_send=1.0, **vec))
 
 
@@ -109,7 +108,7 @@ def _slave_bytes() -> bytes:
         (b"\xc1", "malformed", "MasterState"),
         (encode(master(1))[:-4], "malformed", "truncated"),
         (msgspec.msgpack.encode({"seq": 1}), "schema", "array"),
-        (encode(master(1, version=2)), "version", "version 2 != 1"),
+        (encode(master(1, version=SCHEMA_VERSION + 1)), "version", f"version {SCHEMA_VERSION + 1} != {SCHEMA_VERSION}"),
         (msgspec.msgpack.encode([3, 1, 0.0]), "version", "version 3"),
         (encode(master(1, dq=[0.0, math.nan])), "nonfinite", "MasterState.dq"),
         (encode(master(1, t_send=math.inf)), "nonfinite", "MasterState.t_send"),

@@ -111,9 +111,8 @@ def test_actions_publish_validated_commands(web_sessions, tmp_path: Path) -> Non
         z2 = [0.0, 0.0]
         m = MasterState(seq=1, t_send=time.time(), q=[0.1, -0.2], dq=z2, ddq=z2, tau_h=z2, tau_f=z2,
                         f_h=[1.0, 0.0], f_e_echo=[0.5, 0.0])
-        s = SlaveState(seq=1, t_send=time.time(), q=z2, f_e=z2, q_ref=[0.05, -0.1], dq_hat=z2,
-                       ddq_hat=z2, dq_fd=z2, u=z2, I_e=z2, Omega=z2, eval_q=[0.04, -0.1], eval_dq=z2,
-                       eval_ddq=z2, eval_f_e=[0.6, 0.0])
+        s = SlaveState(seq=1, t_send=time.time(), q=[0.04, -0.1], f_e=[0.6, 0.0], q_ref=[0.05, -0.1], dq_hat=z2,
+                       ddq_hat=z2, dq_fd=z2, u=z2, I_e=z2, Omega=z2)
         test_s.put(keys.master_state, encode(m))
         test_s.put(keys.slave_state, encode(s))
 
@@ -222,7 +221,7 @@ def test_browser_drag_moves_master_and_slave(tmp_path: Path, artifacts: Path) ->
             # judged from one once came 40 ms BEFORE the master's. So: the mean over the last second,
             # and a threshold above the wander seen in it.
             rest = [slave_state_decoder(2).decode(p) for t, p in seen.items[keys.slave_state] if t >= t_drag - 1.0]
-            rest_q = np.array([m.eval_q for m in rest]) if rest else np.array([q_rest])
+            rest_q = np.array([m.q for m in rest]) if rest else np.array([q_rest])
             q_rest_slave = rest_q.mean(axis=0)
             wander = float(np.max(np.abs(rest_q - q_rest_slave)))
             q_rest_ref = np.asarray(rest[-1].q_ref) if rest else np.asarray(q_rest)
@@ -263,7 +262,7 @@ def test_browser_drag_moves_master_and_slave(tmp_path: Path, artifacts: Path) ->
                                          "q_ref", q_rest_ref, t_drag), 60.0, "the slave's reference to move", step=0.2)
             # And the slave itself, by more than its wander at rest.
             t_s = wait_for(lambda: onset(seen.items[keys.slave_state], slave_state_decoder(2).decode,
-                                         "eval_q", q_rest_slave, t_drag, threshold=0.02 + wander), 60.0,
+                                         "q", q_rest_slave, t_drag, threshold=0.02 + wander), 60.0,
                            "the slave to follow", step=0.2)
             # The slave's own lag: the shift that best lays its path over the master's. Not from two
             # threshold crossings: the master ramps slowly (0.005 -> 0.02 rad took 0.8 s once) and the
@@ -352,7 +351,7 @@ def follow_lag(seen: Collector, keys: Keys, t0: float, t1: float, q_rest, q_rest
         return np.array([x.t_send for x in msgs]), np.array([getattr(x, field) for x in msgs], dtype=float)
 
     tm, qm = series(keys.master_state, master_state_decoder(2).decode, "q")
-    ts, qs = series(keys.slave_state, slave_state_decoder(2).decode, "eval_q")
+    ts, qs = series(keys.slave_state, slave_state_decoder(2).decode, "q")
     qm, qs = qm - np.asarray(q_rest), qs - np.asarray(q_rest_slave)
     best = (math.nan, math.inf)
     for tau in np.arange(0.0, max_lag, 0.005):
@@ -382,7 +381,7 @@ def drag_trace(seen: Collector, keys: Keys, t0: float, t1: float, q_rest, q_rest
     for _, payload in seen.items[keys.slave_state]:
         m = ds(payload)
         if t0 <= m.t_send <= t1:
-            rows.append((m.t_send, "slave", *m.eval_q, *m.q_ref, int(m.hold), m.echo_t_send))
+            rows.append((m.t_send, "slave", *m.q, *m.q_ref, int(m.hold), m.echo_t_send))
     rows.sort()
     with out.open("w") as f:
         f.write("t_send,stream,q1,q2,q_ref1,q_ref2,hold,echo_t_send\n")

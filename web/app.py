@@ -21,7 +21,7 @@ import viser
 import zenoh
 
 from shared.factory import CONTROLLERS, make_robot
-from shared.messages import MasterState, SlaveState
+from shared.messages import MasterState, SlaveState, SlaveTruth
 from shared.robots import Robot
 from shared.scenario import Scenario, ScenarioError, load
 from shared.transport.keys import Keys
@@ -97,6 +97,8 @@ class WebApp:
         self.master: MasterState | None = None
         self.slave: SlaveState | None = None
         self._t_master = self._t_slave = -math.inf
+        self.truth: SlaveTruth | None = None
+        self._t_truth = -math.inf
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="web-ui", daemon=True)
         self._last_notice: tuple[str, float] = ("", 0.0)
@@ -259,12 +261,12 @@ class WebApp:
                 (MASTER_HEX, DELAYED_HEX, SLAVE_HEX), ((4.0, 4.0), None, None)), rate_hz=self.rate_hz)
                 for j in range(n)]
             self.vel_plots = [LivePlot(self.server, PlotSpec(
-                f"Slave velocity, {joint} {j + 1}", "rad/s", ("true", "observer", "finite diff."),
+                f"Slave velocity, {joint} {j + 1}", "rad/s", ("true (simulator)", "observer", "finite diff."),
                 ("#333333", "#d6336c", "#20a0a0"), (None, None, (3.0, 3.0))), rate_hz=self.rate_hz)
                 for j in range(n)]
             axes = ("x", "y", "z") if self.task.kind != "joint" else tuple(f"joint {j + 1}" for j in range(n))
             self.force_plots = [LivePlot(self.server, PlotSpec(
-                f"Force, {axes[k]}", t.force_unit, ("contact (slave)", "reflected (master)"),
+                f"Force, {axes[k]}", t.force_unit, ("sensor (slave)", "reflected (master)"),
                 ("#d21e1e", "#8c32c8")), rate_hz=self.rate_hz) for k in range(t.dim)]
         with panel.add_tab("Status", viser.Icon.ACTIVITY):
             self.status_md = g.add_markdown("*waiting for the services…*")
@@ -374,6 +376,8 @@ class WebApp:
             self.master, self._t_master = d.master, now
         if d.slave is not None:
             self.slave, self._t_slave = d.slave, now
+        if d.truth is not None:
+            self.truth, self._t_truth = d.truth, now
         replaying = self.replay.update()
         if replaying != self._replaying:
             self._set_replaying(replaying)
@@ -392,12 +396,14 @@ class WebApp:
         fresh = m is not None and s is not None and now - self._t_master < 0.5 and now - self._t_slave < 0.5
         if fresh:
             assert m is not None and s is not None
+            # The true velocity only where the simulator publishes it (a real slave has none).
+            truth = self.truth if self.truth is not None and now - self._t_truth < 0.5 else None
             for j, p in enumerate(self.pos_plots):
-                p.push(now, np.array([m.q[j], s.q_ref[j], s.eval_q[j]]))
+                p.push(now, np.array([m.q[j], s.q_ref[j], s.q[j]]))
             for j, p in enumerate(self.vel_plots):
-                p.push(now, np.array([s.eval_dq[j], s.dq_hat[j], s.dq_fd[j]]))
+                p.push(now, np.array([truth.dq[j] if truth is not None else np.nan, s.dq_hat[j], s.dq_fd[j]]))
             for k, p in enumerate(self.force_plots):
-                p.push(now, np.array([s.eval_f_e[k], m.f_e_echo[k]]))
+                p.push(now, np.array([s.f_e[k], m.f_e_echo[k]]))
         for p in (*self.pos_plots, *self.vel_plots, *self.force_plots):
             p.redraw(now)
 
@@ -427,11 +433,12 @@ class WebApp:
                 self.spring.visible = True
 
     def _pose_slave(self, s: SlaveState) -> None:
-        q = np.asarray(s.eval_q, float)
+        # What the slave measured (encoder, force sensor): the view a real robot's page would show.
+        q = np.asarray(s.q, float)
         self.slave_view.update(q)
         self.ghost_view.update(np.asarray(s.q_ref, float))
         ee = sc.task_point(self.slave_robot, q)
-        self.f_e_arrow.update(ee, sc.task_force_vector(self.slave_robot, q, np.asarray(s.eval_f_e)))
+        self.f_e_arrow.update(ee, sc.task_force_vector(self.slave_robot, q, np.asarray(s.f_e)))
 
     def status(self, now: float) -> None:
         """Refresh the status panel and the labels (twice a second)."""

@@ -24,8 +24,9 @@ from shared.codec import (
     master_state_decoder,
     peek_header,
     slave_state_decoder,
+    slave_truth_decoder,
 )
-from shared.messages import MasterState, OperatorCommand, SlaveState
+from shared.messages import MasterState, OperatorCommand, SlaveState, SlaveTruth
 from shared.transport.keys import Keys
 
 
@@ -90,12 +91,14 @@ class Drained:
     Attributes:
         master, slave: The newest valid message of each stream (None if none arrived).
         n_master, n_slave: How many arrived since the last tick.
+        truth: The newest ground truth of a simulated slave (None if none arrived: a real slave).
     """
 
     master: MasterState | None
     slave: SlaveState | None
     n_master: int
     n_slave: int
+    truth: SlaveTruth | None = None
 
 
 class Bus:
@@ -118,10 +121,14 @@ class Bus:
         # page gets them.
         self._master = session.declare_subscriber(keys.master_state, ring_handler(ring))
         self._slave = session.declare_subscriber(keys.slave_state, ring_handler(ring))
+        # The simulator's truth, for the plots only (a real slave publishes none).
+        self._truth = session.declare_subscriber(keys.slave_truth, ring_handler(ring))
         self._decode_master = master_state_decoder(n).decode
         self._decode_slave = slave_state_decoder(n).decode
+        self._decode_truth = slave_truth_decoder(n).decode
         self.master_counter = StreamCounter()
         self.slave_counter = StreamCounter()
+        self.truth_counter = StreamCounter()
         self._lock = threading.Lock()
         self._stats: dict[str, tuple[float, bytes]] = {}
         self._alive: dict[str, bool] = {}
@@ -168,9 +175,10 @@ class Bus:
         now = time.time()
         master, n_m = self._drain_one(self._master, self._decode_master, self.master_counter)
         slave, n_s = self._drain_one(self._slave, self._decode_slave, self.slave_counter)
+        truth, _ = self._drain_one(self._truth, self._decode_truth, self.truth_counter)
         self.master_counter.mark(now)
         self.slave_counter.mark(now)
-        return Drained(master, slave, n_m, n_s)
+        return Drained(master, slave, n_m, n_s, truth)
 
     @staticmethod
     def _drain_one(sub, decode, counter: StreamCounter):  # noqa: ANN205 - (message or None, count)
@@ -276,7 +284,7 @@ class Bus:
 
     def close(self) -> None:
         """Undeclare everything (the session itself is closed by its owner)."""
-        for sub in (self._master, self._slave, *self._subs):
+        for sub in (self._master, self._slave, self._truth, *self._subs):
             try:
                 sub.undeclare()
             except zenoh.ZError:

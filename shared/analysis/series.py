@@ -10,19 +10,21 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from shared.messages import MasterState, SlaveState
+from shared.messages import MasterState, SlaveState, SlaveTruth
 
 # Series name -> message field. Master fields are prefixed m_, slave fields s_.
 MASTER_FIELDS = {"q_m": "q", "dq_m": "dq", "ddq_m": "ddq", "f_h": "f_h", "tau_h": "tau_h",
                  "tau_f": "tau_f", "f_e_echo": "f_e_echo", "u_m": "u"}
 SLAVE_FIELDS = {"q_s_meas": "q", "f_e": "f_e", "q_ref": "q_ref", "dq_hat": "dq_hat",
-                "ddq_hat": "ddq_hat", "dq_fd": "dq_fd", "u_s": "u", "I_e": "I_e", "Omega": "Omega",
-                "q_s": "eval_q", "dq_s": "eval_dq", "ddq_s": "eval_ddq", "f_e_true": "eval_f_e"}
+                "ddq_hat": "ddq_hat", "dq_fd": "dq_fd", "u_s": "u", "I_e": "I_e", "Omega": "Omega"}
+# The simulator's ground truth (SlaveTruth), which the metrics judge measurements and estimates against.
+TRUTH_FIELDS = {"q_s": "q", "dq_s": "dq", "ddq_s": "ddq", "f_e_true": "f_e"}
 SLAVE_FLAGS = {"hold": "hold", "observer_converged": "observer_converged"}
 
 
 class Recorder:
-    """Collects (master, slave) message pairs of one tick each and returns named arrays."""
+    """Collects each tick's master and slave messages and the slave's ground truth, and returns
+    named arrays. A tick without truth (a record of a real robot) has NaN truth series."""
 
     CHUNK = 2000
 
@@ -30,12 +32,14 @@ class Recorder:
         self._t: list[float] = []
         self._m: list[MasterState] = []
         self._s: list[SlaveState] = []
+        self._truth: list[SlaveTruth | None] = []
         self._chunks: list[dict[str, np.ndarray]] = []
 
-    def add(self, t: float, m: MasterState, s: SlaveState) -> None:
+    def add(self, t: float, m: MasterState, s: SlaveState, truth: SlaveTruth | None) -> None:
         self._t.append(t)
         self._m.append(m)
         self._s.append(s)
+        self._truth.append(truth)
         if len(self._t) >= self.CHUNK:
             self._flush()
 
@@ -45,10 +49,11 @@ class Recorder:
         chunk = {"t": np.asarray(self._t)}
         chunk |= _stack(self._m, MASTER_FIELDS)
         chunk |= _stack(self._s, SLAVE_FIELDS)
+        chunk |= _truth(self._truth, self._s)
         for name, attr in SLAVE_FLAGS.items():
             chunk[name] = np.fromiter((getattr(s, attr) for s in self._s), bool, len(self._s))
         self._chunks.append(chunk)
-        self._t, self._m, self._s = [], [], []
+        self._t, self._m, self._s, self._truth = [], [], [], []
 
     def last_chunk(self) -> dict[str, np.ndarray]:
         """The chunk just stacked (for checks made as the run goes)."""
@@ -64,6 +69,18 @@ class Recorder:
 def _stack(msgs: Iterable, fields: dict[str, str]) -> dict[str, np.ndarray]:
     msgs = list(msgs)
     return {name: np.array([getattr(m, attr) for m in msgs], dtype=float) for name, attr in fields.items()}
+
+
+def _truth(truths: list[SlaveTruth | None], slaves: list[SlaveState]) -> dict[str, np.ndarray]:
+    if all(x is not None for x in truths):
+        return _stack(truths, TRUTH_FIELDS)
+    n, m = len(slaves[0].q), len(slaves[0].f_e)
+    out = {name: np.full((len(truths), m if attr == "f_e" else n), np.nan) for name, attr in TRUTH_FIELDS.items()}
+    for i, x in enumerate(truths):
+        if x is not None:
+            for name, attr in TRUTH_FIELDS.items():
+                out[name][i] = getattr(x, attr)
+    return out
 
 
 def first_nonfinite(chunk: dict[str, np.ndarray]) -> tuple[str, int] | None:

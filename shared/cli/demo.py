@@ -26,7 +26,7 @@ import msgspec
 import zenoh
 
 from shared.analysis.series import Recorder
-from shared.messages import MasterState, SlaveState
+from shared.messages import MasterState, SlaveState, SlaveTruth
 from shared.scenario import Scenario, ScenarioError, load
 from shared.transport import live_metrics as live
 from shared.transport.keys import Keys
@@ -272,9 +272,11 @@ def run_lockstep(args: argparse.Namespace, scenario: Scenario, session: zenoh.Se
 
     Returns 0 (duration done), 1 (a child died, or the services did not come up), None (stopped).
     """
-    keys, streams, stats = Keys(), {"master": SeqStream(), "slave": SeqStream()}, live.StatsRecorder()
+    keys, stats = Keys(), live.StatsRecorder()
+    streams = {"master": SeqStream(), "slave": SeqStream(), "truth": SeqStream()}
     subs = [session.declare_subscriber(keys.master_state, streams["master"]),
             session.declare_subscriber(keys.slave_state, streams["slave"]),
+            session.declare_subscriber(keys.slave_truth, streams["truth"]),
             session.declare_subscriber(keys.stats("netem"), stats),
             session.declare_subscriber(keys.stats("record"), stats)]
     # After the subscribers: the proxy waits for this token, so the summary misses no step.
@@ -313,8 +315,8 @@ def run_lockstep(args: argparse.Namespace, scenario: Scenario, session: zenoh.Se
             from shared.analysis.summary import run_metrics, summary_line
             from shared.results import jsonable
 
-            m = run_metrics(scenario, lockstep_series(streams["master"].messages()[:steps],
-                                                      streams["slave"].messages()[:steps], scenario.dt),
+            kept = (streams[k].messages()[:steps] for k in ("master", "slave", "truth"))
+            m = run_metrics(scenario, lockstep_series(*kept, dt=scenario.dt),
                             scenario.duration / wall)
             say("demo", summary_line(scenario.name, m))
             say("demo", f"{steps} steps in {wall:.1f} s of wall time, {wall / steps * 1e3:.2f} ms a step")
@@ -330,17 +332,18 @@ def wait_recorded(stats: live.StatsRecorder, steps: int, stop: threading.Event, 
     end = time.monotonic() + timeout
     while not stop.wait(0.2) and time.monotonic() < end:
         last = stats.get("record")[-1]["streams"] if stats.get("record") else {}
-        if all(last.get(k, {}).get("received", 0) >= steps for k in ("master/state", "slave/state")):
+        if all(last.get(k, {}).get("received", 0) >= steps for k in ("master/state", "slave/state", "slave/truth")):
             return
     say("demo", f"the recorder did not report all {steps} steps of both sites within {timeout:.0f} s")
 
 
-def lockstep_series(master: list[bytes], slave: list[bytes], dt: float) -> dict:
+def lockstep_series(master: list[bytes], slave: list[bytes], truth: list[bytes], dt: float) -> dict:
     """The run's series, as the in-process experiment keeps them, from the sites' messages."""
     rec = Recorder()
     dm, ds = msgspec.msgpack.Decoder(MasterState), msgspec.msgpack.Decoder(SlaveState)
-    for k, (mb, sb) in enumerate(zip(master, slave, strict=True)):
-        rec.add(k * dt, dm.decode(mb), ds.decode(sb))
+    dt_ = msgspec.msgpack.Decoder(SlaveTruth)
+    for k, (mb, sb, tb) in enumerate(zip(master, slave, truth, strict=True)):
+        rec.add(k * dt, dm.decode(mb), ds.decode(sb), dt_.decode(tb))
     return rec.arrays()
 
 

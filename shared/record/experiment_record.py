@@ -20,14 +20,16 @@ from typing import Any
 import msgspec
 from mcap.writer import CompressionType
 
-from shared.analysis.series import MASTER_FIELDS, SLAVE_FIELDS, SLAVE_FLAGS
-from shared.messages import MasterState, SlaveState
+from shared.analysis.series import MASTER_FIELDS, SLAVE_FIELDS, SLAVE_FLAGS, TRUTH_FIELDS
+from shared.messages import MasterState, SlaveState, SlaveTruth
 from shared.record.mcap_writer import RecordWriter, hosts, record_info, versions
 from shared.record.schema import struct_to_json, topic_name
 from shared.results import Result
 
 MASTER_TOPIC, SLAVE_TOPIC = topic_name("master/state"), topic_name("slave/state")
+TRUTH_TOPIC = topic_name("slave/truth")
 _MASTER, _SLAVE = msgspec.msgpack.Decoder(MasterState), msgspec.msgpack.Decoder(SlaveState)
+_TRUTH = msgspec.msgpack.Decoder(SlaveTruth)
 
 
 def flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -74,23 +76,26 @@ def write_experiment_record(result: Result, path: str | Path) -> Path:
         w.metadata("experiment", {k: m[k] for k in ("realtime_factor", "steps", "delay_s") if k in m})
         w.channel(MASTER_TOPIC)
         w.channel(SLAVE_TOPIC)
+        w.channel(TRUTH_TOPIC)
         if not s:
             return Path(path)
         t = s["t"].tolist()
         if kept is not None:
-            for k, ((mb, sb), tk) in enumerate(zip(kept, t, strict=True)):
+            for k, ((mb, sb, tb), tk) in enumerate(zip(kept, t, strict=True)):
                 ns = round(tk * 1e9)
-                mm, ss = _MASTER.decode(mb), _SLAVE.decode(sb)
-                w.write(MASTER_TOPIC, struct_to_json(mm), log_time_ns=ns, publish_time_ns=ns, sequence=k)
-                w.write(SLAVE_TOPIC, struct_to_json(ss), log_time_ns=ns, publish_time_ns=ns, sequence=k)
+                for topic, msg in ((MASTER_TOPIC, _MASTER.decode(mb)), (SLAVE_TOPIC, _SLAVE.decode(sb)),
+                                   (TRUTH_TOPIC, _TRUTH.decode(tb))):
+                    w.write(topic, struct_to_json(msg), log_time_ns=ns, publish_time_ns=ns, sequence=k)
             return Path(path)
         mcols = {f: s[name].tolist() for name, f in MASTER_FIELDS.items()}
         scols = {f: s[name].tolist() for name, f in SLAVE_FIELDS.items()}
         scols |= {f: s[name].tolist() for name, f in SLAVE_FLAGS.items()}
+        tcols = {f: s[name].tolist() for name, f in TRUTH_FIELDS.items()}
         for k, tk in enumerate(t):
             ns = round(tk * 1e9)
             mm = MasterState(seq=k, t_send=tk, **{f: c[k] for f, c in mcols.items()})
             ss = SlaveState(seq=k, t_send=tk, **{f: c[k] for f, c in scols.items()})
-            w.write(MASTER_TOPIC, struct_to_json(mm), log_time_ns=ns, publish_time_ns=ns, sequence=k)
-            w.write(SLAVE_TOPIC, struct_to_json(ss), log_time_ns=ns, publish_time_ns=ns, sequence=k)
+            tt = SlaveTruth(seq=k, t_send=tk, **{f: c[k] for f, c in tcols.items()})
+            for topic, msg in ((MASTER_TOPIC, mm), (SLAVE_TOPIC, ss), (TRUTH_TOPIC, tt)):
+                w.write(topic, struct_to_json(msg), log_time_ns=ns, publish_time_ns=ns, sequence=k)
     return Path(path)

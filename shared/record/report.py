@@ -39,12 +39,13 @@ class ReportError(ValueError):
 
 def experiment_series(rec: Record) -> dict[str, np.ndarray]:
     """The exact series of an in-process experiment's record."""
-    ms, ss = rec.structs("/master/state"), rec.structs("/slave/state")
-    if len(ms) != len(ss):
-        raise ReportError(f"{rec.path}: {len(ms)} master and {len(ss)} slave messages: not one pair per tick")
+    ms, ss, ts = rec.structs("/master/state"), rec.structs("/slave/state"), rec.structs("/slave/truth")
+    if not len(ms) == len(ss) == len(ts):
+        raise ReportError(f"{rec.path}: {len(ms)} master, {len(ss)} slave and {len(ts)} truth messages: "
+                          "not one of each per tick")
     r = Recorder()
-    for m, s in zip(ms, ss, strict=True):
-        r.add(m.t_send, m, s)  # type: ignore[attr-defined]
+    for m, s, truth in zip(ms, ss, ts, strict=True):
+        r.add(m.t_send, m, s, truth)  # type: ignore[attr-defined, arg-type]
     return r.arrays()
 
 
@@ -64,6 +65,8 @@ def live_series(rec: Record) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         raise ReportError(f"{rec.path}: {len(slaves)} slave messages: nothing to judge")
     mtopic = "/master/state" if rec.messages.get("/master/state") else "/link/master/state"
     masters: list[MasterState] = sorted(rec.structs(mtopic), key=lambda m: m.t_send)  # type: ignore[arg-type]
+    # The simulator's truth, where the record has it (a real slave publishes none), by the slave's seq.
+    truths = {x.seq: x for x in rec.structs("/slave/truth")}
     t_send = np.array([s.t_send for s in slaves])
     t0 = float(t_send[0])
     r = Recorder()
@@ -71,16 +74,23 @@ def live_series(rec: Record) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         mt = np.array([m.t_send for m in masters])
         idx = np.clip(np.searchsorted(mt, t_send, side="right") - 1, 0, len(masters) - 1)
         for s, i in zip(slaves, idx, strict=True):
-            r.add(s.t_send - t0, masters[i], s)
+            r.add(s.t_send - t0, masters[i], s, truths.get(s.seq))
     else:
         n = len(slaves[0].q)
         nan_master = MasterState(seq=-1, t_send=np.nan, **{f: [np.nan] * n for f in MASTER_FIELDS.values()})
         for s in slaves:
-            r.add(s.t_send - t0, nan_master, s)
+            r.add(s.t_send - t0, nan_master, s, truths.get(s.seq))
     series = r.arrays()
+    with_truth = sum(s.seq in truths for s in slaves)
+    if with_truth < len(slaves):
+        # Judged on what the slave measured where the truth is missing (none at all for a real robot).
+        missing = np.isnan(series["q_s"]).any(axis=1)
+        series["q_s"][missing] = series["q_s_meas"][missing]
     seqs = np.array([s.seq for s in slaves])
     notes = {"slave_topic": topic, "master_topic": mtopic if masters else None,
              "slave_messages": len(slaves), "slave_seq_gaps": int(seqs[-1] - seqs[0] + 1 - len(seqs)),
+             "truth_messages": with_truth,
+             "q_s": "ground truth" if with_truth == len(slaves) else "measured q where the record has no truth",
              "t0_unix_s": t0}
     return series, notes
 

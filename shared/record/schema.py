@@ -17,7 +17,7 @@ from typing import Any
 
 import msgspec
 
-from shared.messages import SCHEMA_VERSION, MasterState, OperatorCommand, SlaveState
+from shared.messages import SCHEMA_VERSION, MasterState, OperatorCommand, SlaveState, SlaveTruth
 
 MESSAGE_ENCODING = "json"
 SCHEMA_ENCODING = "jsonschema"
@@ -28,11 +28,12 @@ STRUCT_TOPICS: dict[str, type[msgspec.Struct]] = {
     "link/master/state": MasterState,
     "slave/state": SlaveState,
     "link/slave/state": SlaveState,
+    "slave/truth": SlaveTruth,
     "operator/command": OperatorCommand,
 }
 
 #: Streams whose ``seq`` must have no gaps in a complete record.
-SEQUENCED = ("master/state", "slave/state", "link/master/state", "link/slave/state")
+SEQUENCED = ("master/state", "slave/state", "slave/truth", "link/master/state", "link/slave/state")
 
 # Generic JSON payloads (stats, configs): the services define them loosely, so the schema only
 # says "an object"; Foxglove still browses and plots every field.

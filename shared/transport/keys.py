@@ -48,6 +48,11 @@ class Keys:
         return self._k("slave/state")
 
     @property
+    def slave_truth(self) -> str:
+        """The simulated slave's ground truth (evaluation only: no controller or proxy reads it)."""
+        return self._k("slave/truth")
+
+    @property
     def link_slave_state(self) -> str:
         """Slave state after the channel: what the master subscribes to."""
         return self._k("link/slave/state")

@@ -95,7 +95,8 @@ def _rms(a: np.ndarray) -> float:
 
 
 def tracking(series: dict[str, np.ndarray], settle_s: float = 1.0) -> dict[str, float]:
-    """Tracking of the slave: error ``q_s − q_ref`` (``q_ref = K_p q_m^d``), joints pooled.
+    """Tracking of the slave: error ``q − q_ref`` (the slave's measured ``q``, ``q_ref = K_p q_m^d``:
+    both on the slave's own stream, as a real deployment sees them), joints pooled.
 
     Samples count from ``settle_s`` after the first sample in which the slave tracks (not ``hold``)
     and only outside ``hold``: a slave service usually starts before its master and holds until the
@@ -112,7 +113,7 @@ def tracking(series: dict[str, np.ndarray], settle_s: float = 1.0) -> dict[str, 
     if not active.any():
         return out
     sel = active & (t >= t[int(np.argmax(active))] + settle_s)
-    err, ref = series["q_s"][sel] - series["q_ref"][sel], series["q_ref"][sel]
+    err, ref = series["q_s_meas"][sel] - series["q_ref"][sel], series["q_ref"][sel]
     scale = _rms(ref)
     out.update(tracking_nrmse=_rms(err) / scale if scale > 0 else float("nan"), samples=float(sel.sum()),
                tracking_max_error=float(np.max(np.abs(err))) if err.size else float("nan"))

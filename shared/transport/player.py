@@ -35,7 +35,7 @@ log = logging.getLogger("teleop.replay")
 
 #: What is republished by default: what the live views show. Commands and settings are not, so a
 #: replay can never steer a service that happens to run under the replay prefix.
-DEFAULT_TOPICS = ("/master/state", "/slave/state", "/link/master/state", "/link/slave/state")
+DEFAULT_TOPICS = ("/master/state", "/slave/state", "/slave/truth", "/link/master/state", "/link/slave/state")
 STATS_SUFFIX = "/stats"
 
 

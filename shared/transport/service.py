@@ -150,10 +150,17 @@ class SiteAdapter(Protocol):
     ``inputs``: the other site's delayed states as ``(site arrival time, payload)``), steps the site
     at site time ``t`` and returns its message. ``seq`` (lockstep) numbers that message; ``None``
     (real time) lets the site number on from its first :func:`first_seq`.
+
+    ``evaluation_key`` (or None) names a stream of the simulator's ground truth, kept off the
+    site's own messages; ``evaluation()`` returns the message of the step just taken, published
+    there after the site's (with the same ``t_send``).
     """
 
     input_key: str
     output_key: str
+    evaluation_key: str | None
+
+    def evaluation(self) -> msgspec.Struct | None: ...
 
     def step(self, t: float, inputs: list[tuple[float, bytes]], seq: int | None) -> msgspec.Struct: ...
 
@@ -199,6 +206,8 @@ def run_service(name: str, args: argparse.Namespace, setup: Callable[[ServiceCon
         # Lockstep has no deadline to protect: a state blocks rather than drops, so that every observer
         # (a recorder, the demo's summary) gets every step.
         pub = declare_control_publisher(session, adapter.output_key, block=clock_kind == "lockstep")
+        eval_pub = (declare_control_publisher(session, adapter.evaluation_key, block=clock_kind == "lockstep")
+                    if adapter.evaluation_key else None)
         stats_pub = session.declare_publisher(keys.stats(name), encoding=zenoh.Encoding.APPLICATION_JSON)
         encode_json = msgspec.json.Encoder().encode
         window = StatsWindow(scenario.dt, name)
@@ -212,9 +221,9 @@ def run_service(name: str, args: argparse.Namespace, setup: Callable[[ServiceCon
                  1.0 / scenario.dt, clock_kind)
         try:
             if clock_kind == "lockstep":
-                rc = _run_lockstep(ctx, adapter, pub, window, publish_stats, stop)
+                rc = _run_lockstep(ctx, adapter, pub, eval_pub, window, publish_stats, stop)
             else:
-                rc = _run_realtime(ctx, adapter, pub, window, publish_stats, stop)
+                rc = _run_realtime(ctx, adapter, pub, eval_pub, window, publish_stats, stop)
         finally:
             ctx.drops.flush(force=True)
         last = window.history[-1] if window.history else None
@@ -224,8 +233,8 @@ def run_service(name: str, args: argparse.Namespace, setup: Callable[[ServiceCon
     return rc
 
 
-def _run_realtime(ctx: ServiceContext, adapter: SiteAdapter, pub: zenoh.Publisher, window: StatsWindow,
-                  publish_stats: Callable[[LoopStats], None], stop: threading.Event) -> int:
+def _run_realtime(ctx: ServiceContext, adapter: SiteAdapter, pub: zenoh.Publisher, eval_pub: zenoh.Publisher | None,
+                  window: StatsWindow, publish_stats: Callable[[LoopStats], None], stop: threading.Event) -> int:
     inputs = PayloadQueue(ctx.session, adapter.input_key, clock=time.monotonic)
     token = ctx.session.liveliness().declare_token(ctx.keys.alive(ctx.name))
     clock = SimClock(ctx.scenario.dt)
@@ -241,6 +250,9 @@ def _run_realtime(ctx: ServiceContext, adapter: SiteAdapter, pub: zenoh.Publishe
             out = adapter.step(t, arrived, None)
             out.t_send = time.time()  # the transport stamps its own clock; the site's t is local
             pub.put(encode(out))
+            if eval_pub is not None and (truth := adapter.evaluation()) is not None:
+                truth.t_send = out.t_send
+                eval_pub.put(encode(truth))
 
     loop = RtLoop(ctx.scenario.dt, service=ctx.name)
     loop.stats = window
@@ -249,8 +261,8 @@ def _run_realtime(ctx: ServiceContext, adapter: SiteAdapter, pub: zenoh.Publishe
     return 0
 
 
-def _run_lockstep(ctx: ServiceContext, adapter: SiteAdapter, pub: zenoh.Publisher, window: StatsWindow,
-                  publish_stats: Callable[[LoopStats], None], stop: threading.Event) -> int:
+def _run_lockstep(ctx: ServiceContext, adapter: SiteAdapter, pub: zenoh.Publisher, eval_pub: zenoh.Publisher | None,
+                  window: StatsWindow, publish_stats: Callable[[LoopStats], None], stop: threading.Event) -> int:
     site = SiteClock(ctx.session, ctx.keys.step(ctx.name), ctx.keys.last_step(ctx.name), ctx.scenario.dt, ctx.name)
     # Declared after the step subscriber and the queryable: a proxy that sees the token can reach both.
     token = ctx.session.liveliness().declare_token(ctx.keys.alive(ctx.name))
@@ -259,6 +271,8 @@ def _run_lockstep(ctx: ServiceContext, adapter: SiteAdapter, pub: zenoh.Publishe
     def step(t: float, k: int, inputs: list[bytes]) -> bytes:
         start = clock()
         out = encode(adapter.step(t, [(t, p) for p in inputs], k))  # t_send stays the step's time
+        if eval_pub is not None and (truth := adapter.evaluation()) is not None:
+            eval_pub.put(encode(truth))  # before the state: an observer holding state k has truth k too
         if (closed := window.add(start, clock())) is not None:
             idle()
             publish_stats(closed)

@@ -15,7 +15,7 @@ import numpy as np
 
 from shared.factory import CONTROLLERS
 from shared.loop import build
-from shared.messages import MasterState, SlaveState
+from shared.messages import MasterState, SlaveState, SlaveTruth
 from shared.scenario import ScenarioError, builtin_names, load
 
 PATH = Path(__file__).resolve().parents[1] / "data" / "golden.npz"
@@ -41,16 +41,17 @@ def cases() -> list[tuple[str, str]]:
     return out
 
 
-def run_messages(name: str, controller: str) -> tuple[list[MasterState], list[SlaveState]]:
-    """The messages of one golden run, in order."""
+def run_messages(name: str, controller: str) -> tuple[list[MasterState], list[SlaveState], list[SlaveTruth]]:
+    """The messages of one golden run (and the slave's ground truth), in order."""
     sc = golden_scenario(name, controller)
     loop = build(sc)
-    ms, ss = [], []
+    ms, ss, ts = [], [], []
     for k in range(int(round(sc.duration / sc.dt))):
-        m, s = loop.step(k * sc.dt)
+        m, s, truth = loop.step(k * sc.dt)
         ms.append(m)
         ss.append(s)
-    return ms, ss
+        ts.append(truth)
+    return ms, ss, ts
 
 
 def fields_of(msgs: list, prefix: str) -> dict[str, np.ndarray]:
@@ -65,8 +66,8 @@ def fields_of(msgs: list, prefix: str) -> dict[str, np.ndarray]:
 
 
 def arrays(name: str, controller: str) -> dict[str, np.ndarray]:
-    ms, ss = run_messages(name, controller)
-    return fields_of(ms, "m") | fields_of(ss, "s")
+    ms, ss, ts = run_messages(name, controller)
+    return fields_of(ms, "m") | fields_of(ss, "s") | fields_of(ts, "t")
 
 
 def record(path: Path = PATH) -> None:

@@ -57,7 +57,7 @@ def in_process(case: Case) -> tuple[list[bytes], list[bytes]]:
     sc = case.load()
     loop, ms, ss = build(sc), [], []
     for k in range(int(round(sc.duration / sc.dt))):
-        m, s = loop.step(k * sc.dt)
+        m, s, _ = loop.step(k * sc.dt)
         ms.append(encode(m))
         ss.append(encode(s))
     return ms, ss

@@ -171,7 +171,7 @@ def check_lockstep_run(m: Probe, s: Probe, delay: float = DELAY, jitter: float =
     loop = build(load(scenario, {"channel.delay": delay, "channel.jitter": jitter, "channel.loss": loss}))
     last, bad = max(max(master), max(slave)), []
     for k in range(last + 1):
-        mm, ss = loop.step(k * DT)
+        mm, ss, _ = loop.step(k * DT)
         if (k in master and master[k] != encode(mm)) or (k in slave and slave[k] != encode(ss)):
             bad.append(k)
     print(f"sampled steps {min(slave)}-{max(slave)} of the slave, {min(master)}-{max(master)} of the master; "

@@ -155,7 +155,7 @@ class Stack:
         return live.slave_series(self.slave_stream.since(t_wall))
 
     def slave_q(self) -> np.ndarray:
-        return np.asarray(slave_state_decoder().decode(self.slave_stream.payloads[-1][1]).eval_q, float)
+        return np.asarray(slave_state_decoder().decode(self.slave_stream.payloads[-1][1]).q, float)
 
     def close(self) -> None:
         for sub in self._subs:
