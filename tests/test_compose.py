@@ -207,11 +207,7 @@ def stack() -> Iterator[Stack]:
            "TELEOP_JITTER": str(JITTER), "TELEOP_LOSS": str(LOSS)}
     for var in ("TELEOP_PREFIX", "ZENOH_CONFIG"):
         env.pop(var, None)
-    services = ["router_m", "router_s", "master", "slave", "netem"]
-    if (ROOT / "web" / "app.py").exists():
-        services.append("web")
-    else:
-        print("web/app.py is not there yet: the stack runs without the web service")
+    services = ["router_m", "router_s", "master", "slave", "netem", "web"]
     st = Stack([*cmd, "-f", str(ROOT / "docker-compose.yml")], env, services)
     try:
         st("up", "-d", "--no-build", *services, timeout=900)

@@ -65,12 +65,12 @@ def test_experiment_record_opens_with_the_mcap_library(experiment_out: Path) -> 
         summary = reader.get_summary()
         assert summary is not None  # finalized: indexed, Foxglove seeks in it
         topics = {c.topic: c for c in summary.channels.values()}
-        assert set(topics) == {"/master/state", "/slave/state"}
+        assert set(topics) == {"/master/state", "/slave/state", "/slave/truth"}
         for c in topics.values():
             assert c.message_encoding == "json"
             assert summary.schemas[c.schema_id].encoding == "jsonschema"
         counts = {summary.channels[k].topic: v for k, v in summary.statistics.channel_message_counts.items()}
-        assert counts == {"/master/state": 2000, "/slave/state": 2000}
+        assert counts == {"/master/state": 2000, "/slave/state": 2000, "/slave/truth": 2000}
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
     assert {"teleop", "scenario", "parameters", "controller", "channel", "versions", "hosts"} <= set(meta)
     assert meta["teleop"]["kind"] == "experiment"
@@ -210,7 +210,7 @@ def test_lockstep_record_holds_every_message_of_the_experiments_record(tmp_path:
                             tmp_path / "exp.mcap")
     live, offline = read_record(tmp_path / "live.mcap"), read_record(tmp_path / "exp.mcap")
     assert live.finalized and not live.error and offline.finalized
-    for topic in ("/master/state", "/slave/state"):
+    for topic in ("/master/state", "/slave/state", "/slave/truth"):
         got, want = [m.data for m in live.messages[topic]], [m.data for m in offline.messages[topic]]
         assert len(want) == 1500 and got == want, topic
     # The proxy's copies too: every released message, in order, none lost (T = 250 steps of 1500).
@@ -406,7 +406,7 @@ def test_sweep_writes_a_record_per_run_and_report_reproduces_its_metrics(tmp_pat
             assert summary is not None and summary.statistics is not None
             counts = {summary.channels[c].topic: n for c, n in summary.statistics.channel_message_counts.items()}
             meta = {m.name: m.metadata for m in reader.iter_metadata()}
-        assert counts == {"/master/state": 2000, "/slave/state": 2000}, counts
+        assert counts == {"/master/state": 2000, "/slave/state": 2000, "/slave/truth": 2000}, counts
         assert meta["teleop"]["kind"] == "experiment" and meta["controller"]["slave"] == row["controller"]
         assert json.loads(meta["channel"]["delay_s"]) == float(row["delay_s"])
 

@@ -23,7 +23,7 @@ import pytest
 
 from shared.codec import encode, peek_header
 from shared.experiment import jsonable, run, summary_line
-from shared.messages import MasterState, OperatorCommand, SlaveState
+from shared.messages import SCHEMA_VERSION, MasterState, OperatorCommand, SlaveState, SlaveTruth
 from shared.scenario import load
 from shared.transport import live_metrics as live
 from shared.transport.publish import declare_control_publisher
@@ -93,9 +93,13 @@ def test_lockstep_watchdog_holds_after_its_steps_and_resumes_on_the_next_message
     series = live.slave_series([(0.0, p) for p in payloads])
     assert peak(series, "u_s") <= TAU_MAX + 1e-9
     # Holding still: from 0.5 s into the hold the arm moves slower than 0.5 rad/s (it entered the
-    # hold at whatever phase of the sine the proxy's change landed, and its spring and damping stop it).
+    # hold at whatever phase of the sine the proxy's change landed, and its spring and damping stop it),
+    # judged on the simulator's truth of the same steps.
+    truth = decoded(s.truth_seq.messages()[:len(payloads)], SlaveTruth)
+    assert [x.seq for x in truth] == [x.seq for x in ss]
+    dq_true = np.abs(np.array([x.dq for x in truth]))
     still = (np.arange(len(hold)) >= h + 500) & (np.arange(len(hold)) < r)
-    assert still.any() and peak(series, "dq_s", still) < 0.5
+    assert still.any() and float(dq_true[still].max()) < 0.5
 
 
 def test_realtime_delay_is_a_floor_and_nothing_is_lost(stack: Callable[..., Stack]) -> None:
@@ -119,10 +123,10 @@ def _bad_state_payloads() -> list[bytes]:
     z = [0.0, 0.0]
     good = encode(MasterState(seq=10**9, t_send=time.time(), q=z, dq=z, ddq=z, tau_h=z, tau_f=z, f_h=z, f_e_echo=z))
     fields = msgspec.msgpack.decode(good)
-    wrong_version = msgspec.msgpack.encode([2, *fields[1:]])
+    wrong_version = msgspec.msgpack.encode([SCHEMA_VERSION + 1, *fields[1:]])
     nan = msgspec.msgpack.encode([*fields[:3], NAN2, *fields[4:]])
-    slave_like_nan = msgspec.msgpack.encode([1, 10**9, time.time(), *([NAN2] * 2), False, *([NAN2] * 7), True,
-                                             *([NAN2] * 4), -1, math.nan])
+    slave_like_nan = msgspec.msgpack.encode([SCHEMA_VERSION, 10**9, time.time(), *([NAN2] * 2), False,
+                                             *([NAN2] * 7), True, -1, math.nan])
     return [b"\x00\xffgarbage", good[: len(good) // 2], wrong_version, nan, slave_like_nan, b""]
 
 
@@ -166,7 +170,7 @@ def test_bad_payloads_are_counted_and_ignored(stack: Callable[..., Stack]) -> No
     stats = {n: s.stats.get(n)[-1] for n in ("master", "slave")}
     assert stats["master"]["counters"]["commands"] == 0 and stats["slave"]["counters"]["configs"] == 0
     series = s.slave_since(t_bad)
-    assert np.isfinite(series["q_s"]).all() and np.isfinite(series["u_s"]).all()
+    assert np.isfinite(series["q_s_meas"]).all() and np.isfinite(series["u_s"]).all()
     assert peak(series, "u_s") <= TAU_MAX + 1e-9
     # Never acted on: a NaN or wrong-version message with seq 10^9 taken would freeze the slave in hold.
     assert s.wait_tracking(30)

@@ -21,8 +21,8 @@ import time
 import numpy as np
 import zenoh
 
-from shared.analysis.series import SLAVE_FIELDS, SLAVE_FLAGS
-from shared.codec import DecodeError, slave_state_decoder
+from shared.analysis.series import SLAVE_FIELDS, SLAVE_FLAGS, TRUTH_FIELDS
+from shared.codec import DecodeError, slave_state_decoder, slave_truth_decoder
 
 
 class StreamRecorder:
@@ -64,8 +64,12 @@ class StatsRecorder:
             return list(self.windows.get(service, []))
 
 
-def slave_series(payloads: list[tuple[float, bytes]], n: int | None = None) -> dict[str, np.ndarray]:
+def slave_series(payloads: list[tuple[float, bytes]], n: int | None = None,
+                 truth: list[tuple[float, bytes]] | None = None) -> dict[str, np.ndarray]:
     """Decode received ``SlaveState`` payloads into the series of an experiment (same names).
+
+    With ``truth`` (received ``SlaveTruth`` payloads of a simulated slave), the ground-truth series
+    (``q_s``, ``dq_s``, ...) too, joined by ``seq``; NaN where a state's truth did not arrive.
 
     ``t`` is the sender's ``t_send`` relative to the first message (the slave's own clock, so no
     clock offset enters), ``t_recv`` the arrival wall time; undecodable payloads are skipped and
@@ -87,6 +91,19 @@ def slave_series(payloads: list[tuple[float, bytes]], n: int | None = None) -> d
             "seq": np.array([m.seq for m in msgs])}
     out |= {name: np.array([getattr(m, attr) for m in msgs], float) for name, attr in SLAVE_FIELDS.items()}
     out |= {name: np.array([getattr(m, attr) for m in msgs], bool) for name, attr in SLAVE_FLAGS.items()}
+    if truth is not None:
+        decode_truth, by_seq = slave_truth_decoder(n).decode, {}
+        for _, payload in truth:
+            try:
+                x = decode_truth(payload)
+            except DecodeError:
+                continue
+            by_seq[x.seq] = x
+        rows = [by_seq.get(m.seq) for m in msgs]
+        n_joints, m_task = len(msgs[0].q), len(msgs[0].f_e)
+        for name, attr in TRUTH_FIELDS.items():
+            missing = [np.nan] * (m_task if attr == "f_e" else n_joints)
+            out[name] = np.array([getattr(r, attr) if r is not None else missing for r in rows], float)
     return out
 
 

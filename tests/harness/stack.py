@@ -77,12 +77,14 @@ class Stack:
         self.session = open_session(self.endpoint, mode="client")
         self.slave_stream, self.master_stream, self.stats = (live.StreamRecorder(), live.StreamRecorder(),
                                                             live.StatsRecorder())
-        self.slave_seq, self.master_seq = SeqStream(), SeqStream()
+        self.truth_stream = live.StreamRecorder()
+        self.slave_seq, self.master_seq, self.truth_seq = SeqStream(), SeqStream(), SeqStream()
         self.extra = {key: live.StreamRecorder() for key in record}
         wanted = [(K.slave_state, self.slave_stream), (K.master_state, self.master_stream), (K.all_stats, self.stats),
-                  *self.extra.items()]
+                  (K.slave_truth, self.truth_stream), *self.extra.items()]
         if self.clock == "lockstep":
-            wanted += [(K.slave_state, self.slave_seq), (K.master_state, self.master_seq)]
+            wanted += [(K.slave_state, self.slave_seq), (K.master_state, self.master_seq),
+                       (K.slave_truth, self.truth_seq)]
         self._subs = [self.session.declare_subscriber(k, cb) for k, cb in wanted]
         for name in names:
             self.start(name)
@@ -152,7 +154,8 @@ class Stack:
         return ws[-1]["counters"].get(name) if ws else None
 
     def slave_since(self, t_wall: float) -> dict[str, np.ndarray]:
-        return live.slave_series(self.slave_stream.since(t_wall))
+        """The slave's series from ``t_wall`` on, with the simulator's truth joined by ``seq``."""
+        return live.slave_series(self.slave_stream.since(t_wall), truth=self.truth_stream.since(t_wall - 1.0))
 
     def slave_q(self) -> np.ndarray:
         return np.asarray(slave_state_decoder().decode(self.slave_stream.payloads[-1][1]).q, float)
