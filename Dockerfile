@@ -51,9 +51,9 @@ RUN set -eu; \
     rm -rf /src; \
     cd /home/teleop; \
     as_teleop() { setpriv --reuid=teleop --regid=teleop --init-groups env HOME=/home/teleop "$@"; }; \
-    as_teleop python3 -c "import pinocchio, zenoh, shared.teleop, shared.transport.router, master_app.service, \
-slave_app.service, netem.service"; \
-    as_teleop python3 -c "from shared.scenario import load; from shared.teleop import build; \
+    as_teleop python3 -c "import pinocchio, zenoh, teleop_lab.shared.loop, teleop_lab.shared.transport.router, \
+teleop_lab.master_app.service, teleop_lab.slave_app.service, teleop_lab.netem.service, teleop_lab.web.app"; \
+    as_teleop python3 -c "from teleop_lab.shared.scenario import load; from teleop_lab.shared.loop import build; \
 sc = load('paper-2dof-sine'); loop = build(sc); [loop.step(k * sc.dt) for k in range(100)]" \
     || echo "warm-up run failed: kernels will be compiled at first start"
 USER teleop

@@ -23,15 +23,16 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.machine import describe  # noqa: E402
-from shared.loop import build  # noqa: E402
-from shared.scenario import load  # noqa: E402
+from teleop_lab.shared.loop import build  # noqa: E402
+from teleop_lab.shared.scenario import load  # noqa: E402
 
 SCENARIO = "paper-2dof-sine"
 
 
 def lockstep_ms(delay: float, duration: float) -> float:
     """Wall-clock ms a step of ``teleop demo --lockstep`` (its own figure, from first to last step)."""
-    out = subprocess.run([sys.executable, "-m", "shared.cli", "demo", "--lockstep", "--headless", "--port", "0",
+    out = subprocess.run([sys.executable, "-m", "teleop_lab.shared.cli",
+                          "demo", "--lockstep", "--headless", "--port", "0",
                           "--scenario", SCENARIO, "--delay", repr(delay), "--duration", repr(duration)],
                          cwd=ROOT, capture_output=True, text=True, timeout=600)
     m = re.search(r"steps in [0-9.]+ s of wall time, ([0-9.]+) ms a step", out.stdout)

@@ -22,7 +22,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # a plain `python bench/…` run, without the editable install
 
-from shared.blocks.observer import (  # noqa: E402
+from teleop_lab.shared.blocks.observer import (  # noqa: E402
     Estimator,
     FiniteDifferenceEstimator,
     FiniteDifferenceParams,

@@ -20,10 +20,10 @@ import pinocchio as pin
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.machine import describe  # noqa: E402
-from shared import robots  # noqa: E402
-from shared.experiment import run  # noqa: E402
-from shared.loop import build  # noqa: E402
-from shared.scenario import load  # noqa: E402
+from teleop_lab.shared import robots  # noqa: E402
+from teleop_lab.shared.experiment import run  # noqa: E402
+from teleop_lab.shared.loop import build  # noqa: E402
+from teleop_lab.shared.scenario import load  # noqa: E402
 
 
 def per_call_us(stmt: str, env: dict, repeats: int) -> float:

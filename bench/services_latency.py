@@ -30,8 +30,8 @@ import zenoh
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # a plain `python bench/…` run, without the editable install
 
-from shared.codec import peek_header  # noqa: E402
-from shared.transport.keys import Keys  # noqa: E402
+from teleop_lab.shared.codec import peek_header  # noqa: E402
+from teleop_lab.shared.transport.keys import Keys  # noqa: E402
 
 K = Keys("bench")
 AIMS: dict[str, float] = {}  # the measured values the issue sets aims for
@@ -86,14 +86,14 @@ def pct(a: np.ndarray) -> tuple[float, float, float]:
 
 def latency_and_delay(rows: list[str]) -> None:
     ep = free_endpoint()
-    procs = [spawn("-m", "shared.cli", "router", "--listen", ep)]
+    procs = [spawn("-m", "teleop_lab.shared.cli", "router", "--listen", ep)]
     try:
         time.sleep(2.0)
         s = session(ep)
         procs.append(spawn("-c", RAW_PUB, ep, "6000"))
         time.sleep(2.0)
         raw = ages_ms(s, "bench/raw", 4.0)
-        procs += [spawn("-m", "shared.cli", name, "-e", ep, "--prefix", K.prefix, *extra)
+        procs += [spawn("-m", "teleop_lab.shared.cli", name, "-e", ep, "--prefix", K.prefix, *extra)
                   for name, extra in (("netem", ["--delay", "0"]), ("slave", []), ("master", []))]
         end = time.monotonic() + 40
         while not {"netem", "slave", "master"} <= {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in
@@ -137,7 +137,7 @@ def cpu_s(pid: int) -> float:
 
 
 def children(pid: int) -> dict[str, int]:
-    """Service name → pid of the demo's children (their command lines are ``-m shared.cli NAME``)."""
+    """Service name → pid of the demo's children (their command lines are ``-m teleop_lab.shared.cli NAME``)."""
     out = {}
     for task in Path(f"/proc/{pid}/task").iterdir():
         for child in (task / "children").read_text().split():
@@ -148,7 +148,7 @@ def children(pid: int) -> dict[str, int]:
 
 def demo_loops(rows: list[str], seconds: float = 25.0) -> None:
     summary = Path(tempfile.mkdtemp()) / "summary.json"
-    demo = subprocess.Popen([sys.executable, "-m", "shared.cli", "demo", "--duration", str(seconds),
+    demo = subprocess.Popen([sys.executable, "-m", "teleop_lab.shared.cli", "demo", "--duration", str(seconds),
                              "--port", "0", "--summary-json", str(summary)], cwd=ROOT, stdout=subprocess.PIPE,
                             text=True)
     for line in demo.stdout:  # type: ignore[union-attr]

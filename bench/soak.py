@@ -33,10 +33,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.machine import describe  # noqa: E402
-from shared.cli import demo  # noqa: E402
-from shared.codec import DecodeError, peek_header  # noqa: E402
-from shared.transport import live_metrics as live  # noqa: E402
-from shared.transport.keys import Keys  # noqa: E402
+from teleop_lab.shared.cli import demo  # noqa: E402
+from teleop_lab.shared.codec import DecodeError, peek_header  # noqa: E402
+from teleop_lab.shared.transport import live_metrics as live  # noqa: E402
+from teleop_lab.shared.transport.keys import Keys  # noqa: E402
 
 TICK = os.sysconf("SC_CLK_TCK")
 PAGE_KB = os.sysconf("SC_PAGE_SIZE") / 1024

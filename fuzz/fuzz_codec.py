@@ -15,9 +15,9 @@ import atheris
 
 # Instrument only our code: coverage feedback comes from the Python validation after msgspec's
 # (compiled, uninstrumented) parse; numpy/msgspec would only slow every run.
-with atheris.instrument_imports(include=["shared"]):
-    from shared.codec import TASK_FIELDS, DecodeError, MessageDecoder, peek_header
-    from shared.messages import SCHEMA_VERSION, MasterState, OperatorCommand, SlaveState
+with atheris.instrument_imports(include=["teleop_lab.shared"]):
+    from teleop_lab.shared.codec import TASK_FIELDS, DecodeError, MessageDecoder, peek_header
+    from teleop_lab.shared.messages import SCHEMA_VERSION, MasterState, OperatorCommand, SlaveState
 
 N = 2  # the paper's 2-DOF arms: what the services decode with
 DECODERS = [MessageDecoder(cls, n) for cls in (MasterState, SlaveState, OperatorCommand) for n in (N, None)]

@@ -11,9 +11,9 @@ import sys
 
 import atheris
 
-with atheris.instrument_imports(include=["netem", "shared.blocks.channel"]):
-    from netem.service import parse_settings
-    from shared.blocks.channel import ChannelParams
+with atheris.instrument_imports(include=["teleop_lab.netem", "teleop_lab.shared.blocks.channel"]):
+    from teleop_lab.netem.service import parse_settings
+    from teleop_lab.shared.blocks.channel import ChannelParams
 
 CURRENT = ChannelParams(delay=0.25, jitter=0.01, loss=0.0, seed=1)
 

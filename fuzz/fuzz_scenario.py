@@ -15,8 +15,8 @@ import tempfile
 
 import atheris
 
-with atheris.instrument_imports(include=["shared.scenario"]):
-    from shared.scenario import Scenario, ScenarioError, load
+with atheris.instrument_imports(include=["teleop_lab.shared.scenario"]):
+    from teleop_lab.shared.scenario import Scenario, ScenarioError, load
 
 # What shared.scenario_flags.overrides_from can give, valid and not.
 OVERRIDES = [{}, {"channel.delay": 0.1}, {"observer.kind": "finite-difference"},

@@ -45,8 +45,8 @@ DEEP_JSON = b'{"delay": ' + b"[" * 1500
 def _codec_seeds() -> list[bytes]:
     import msgspec
 
-    from shared.codec import encode
-    from shared.messages import MasterState, OperatorCommand, SlaveState
+    from teleop_lab.shared.codec import encode
+    from teleop_lab.shared.messages import MasterState, OperatorCommand, SlaveState
 
     msgs = [_filled(MasterState, t_send=1.5), _filled(SlaveState, t_send=1.5, hold=True),
             OperatorCommand(seq=1, t_send=1.0, kind="sine", amplitude=[1.0, 2.0], frequency_hz=0.5, seed=3),
@@ -64,7 +64,7 @@ def _netem_seeds() -> list[bytes]:
 
 
 def _scenario_seeds() -> list[bytes]:
-    from shared.scenario import _BUILTIN, builtin_names
+    from teleop_lab.shared.scenario import _BUILTIN, builtin_names
 
     seeds = [(_BUILTIN / f"{name}.toml").read_bytes() for name in builtin_names()]
     return seeds + [b'base = "paper-2dof-sine"\nduration = 2.0\n[channel]\ndelay = 0.1\n',

@@ -1,5 +1,5 @@
 import sys
 
-from master_app.service import main
+from teleop_lab.master_app.service import main
 
 sys.exit(main())

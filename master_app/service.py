@@ -11,11 +11,19 @@ from __future__ import annotations
 
 import sys
 
-from shared.codec import DecodeError, operator_command_decoder, slave_state_decoder
-from shared.messages import MasterState
-from shared.sites import MasterSite
-from shared.transport.publish import PayloadQueue
-from shared.transport.service import ServiceContext, configure, drain, feed, first_seq, run_service, service_parser
+from teleop_lab.shared.codec import DecodeError, operator_command_decoder, slave_state_decoder
+from teleop_lab.shared.messages import MasterState
+from teleop_lab.shared.sites import MasterSite
+from teleop_lab.shared.transport.publish import PayloadQueue
+from teleop_lab.shared.transport.service import (
+    ServiceContext,
+    configure,
+    drain,
+    feed,
+    first_seq,
+    run_service,
+    service_parser,
+)
 
 
 class MasterAdapter:

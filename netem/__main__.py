@@ -1,7 +1,7 @@
-"""``python -m netem``: same as ``teleop netem``."""
+"""``python -m teleop_lab.netem``: same as ``teleop netem``."""
 
 import sys
 
-from netem.service import main
+from teleop_lab.netem.service import main
 
 sys.exit(main())

@@ -21,12 +21,12 @@ from dataclasses import asdict
 
 import zenoh
 
-from shared.blocks.channel import ChannelParams, DelayLine
-from shared.codec import DecodeError, peek_header
-from shared.transport.keys import Keys
-from shared.transport.lockstep import RESEND_S, TIMEOUT_S, Inbox, Step, encode_step, step_publisher
-from shared.transport.publish import declare_control_publisher
-from shared.transport.rtloop import ms_summary
+from teleop_lab.shared.blocks.channel import ChannelParams, DelayLine
+from teleop_lab.shared.codec import DecodeError, peek_header
+from teleop_lab.shared.transport.keys import Keys
+from teleop_lab.shared.transport.lockstep import RESEND_S, TIMEOUT_S, Inbox, Step, encode_step, step_publisher
+from teleop_lab.shared.transport.publish import declare_control_publisher
+from teleop_lab.shared.transport.rtloop import ms_summary
 
 log = logging.getLogger("teleop.netem")
 SITES = ("master", "slave")

@@ -27,15 +27,20 @@ from dataclasses import asdict, replace
 
 import zenoh
 
-from netem.lockstep import LockstepDirection, ProxyClock
-from shared.blocks.channel import ChannelParams, DelayLine, direction
-from shared.codec import DecodeError, DropCounter, peek_header
-from shared.config import parse_object
-from shared.transport.keys import Keys
-from shared.transport.lockstep import add_clock_argument, clock_from
-from shared.transport.publish import declare_control_publisher
-from shared.transport.rtloop import ms_summary
-from shared.transport.zenoh_cli import add_zenoh_arguments, config_from_args, install_stop_handlers, keys_from_args
+from teleop_lab.netem.lockstep import LockstepDirection, ProxyClock
+from teleop_lab.shared.blocks.channel import ChannelParams, DelayLine, direction
+from teleop_lab.shared.codec import DecodeError, DropCounter, peek_header
+from teleop_lab.shared.config import parse_object
+from teleop_lab.shared.transport.keys import Keys
+from teleop_lab.shared.transport.lockstep import add_clock_argument, clock_from
+from teleop_lab.shared.transport.publish import declare_control_publisher
+from teleop_lab.shared.transport.rtloop import ms_summary
+from teleop_lab.shared.transport.zenoh_cli import (
+    add_zenoh_arguments,
+    config_from_args,
+    install_stop_handlers,
+    keys_from_args,
+)
 
 log = logging.getLogger("teleop.netem")
 SETTINGS = ("delay", "jitter", "loss", "seed")
@@ -240,7 +245,7 @@ def _run_defaults(args: argparse.Namespace) -> tuple[int, float]:
     """The run's seed and the step's dt: the flags, else the --scenario's, else 0 and 1 ms."""
     seed, dt = 0, 0.001
     if args.scenario is not None:
-        from shared.scenario import ScenarioError, load  # only then: the proxy needs no scenario otherwise
+        from teleop_lab.shared.scenario import ScenarioError, load  # only then: the proxy needs no scenario otherwise
 
         try:
             sc = load(args.scenario)

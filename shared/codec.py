@@ -22,7 +22,7 @@ from typing import Any, Generic, TypeVar
 import msgspec
 import numpy as np
 
-from shared.messages import SCHEMA_VERSION, MasterState, OperatorCommand, SlaveState, SlaveTruth
+from teleop_lab.shared.messages import SCHEMA_VERSION, MasterState, OperatorCommand, SlaveState, SlaveTruth
 
 M = TypeVar("M", bound=msgspec.Struct)
 _isfinite = math.isfinite

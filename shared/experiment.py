@@ -19,16 +19,16 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from shared.analysis import figures
-from shared.analysis.outdir import atomic_files
-from shared.analysis.series import Recorder, first_nonfinite
-from shared.analysis.summary import run_metrics, summary_line
-from shared.codec import encode
-from shared.loop import Teleop, build
-from shared.record.experiment_record import write_experiment_record
-from shared.results import Result, SimulationError, jsonable
-from shared.scenario import Scenario, ScenarioError, load
-from shared.scenario_flags import add_override_flags, overrides_from
+from teleop_lab.shared.analysis import figures
+from teleop_lab.shared.analysis.outdir import atomic_files
+from teleop_lab.shared.analysis.series import Recorder, first_nonfinite
+from teleop_lab.shared.analysis.summary import run_metrics, summary_line
+from teleop_lab.shared.codec import encode
+from teleop_lab.shared.loop import Teleop, build
+from teleop_lab.shared.record.experiment_record import write_experiment_record
+from teleop_lab.shared.results import Result, SimulationError, jsonable
+from teleop_lab.shared.scenario import Scenario, ScenarioError, load
+from teleop_lab.shared.scenario_flags import add_override_flags, overrides_from
 
 # Re-exported: what a caller of ``run`` needs, in one import.
 __all__ = ["Result", "SimulationError", "jsonable", "main", "run", "run_metrics", "summary_line", "write"]

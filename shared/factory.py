@@ -13,22 +13,22 @@ from pathlib import Path
 
 import numpy as np
 
-from shared import robots
-from shared.blocks import pd_controller, tdpa_controller, wave_controller
-from shared.blocks.ismc import IsmcMaster, IsmcSlave
-from shared.blocks.law import MasterLaw, SlaveLaw
-from shared.blocks.master_controller import MasterImpedanceParams
-from shared.blocks.observer import (
+from teleop_lab.shared import robots
+from teleop_lab.shared.blocks import pd_controller, tdpa_controller, wave_controller
+from teleop_lab.shared.blocks.ismc import IsmcMaster, IsmcSlave
+from teleop_lab.shared.blocks.law import MasterLaw, SlaveLaw
+from teleop_lab.shared.blocks.master_controller import MasterImpedanceParams
+from teleop_lab.shared.blocks.observer import (
     Estimator,
     FiniteDifferenceEstimator,
     FiniteDifferenceParams,
     SuperTwistingObserver,
     SuperTwistingParams,
 )
-from shared.blocks.operator import Operator, OperatorParams
-from shared.blocks.slave_controller import SlaveISMCParams
-from shared.robots import Robot
-from shared.scenario import MatrixSpec, RobotConfig, Scenario, ScenarioError, replace_tables
+from teleop_lab.shared.blocks.operator import Operator, OperatorParams
+from teleop_lab.shared.blocks.slave_controller import SlaveISMCParams
+from teleop_lab.shared.robots import Robot
+from teleop_lab.shared.scenario import MatrixSpec, RobotConfig, Scenario, ScenarioError, replace_tables
 
 CONTROLLERS = ("ismc", "ismc-fd", "pd", "wave", "tdpa")
 

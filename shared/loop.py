@@ -8,10 +8,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from shared.blocks.channel import ChannelParams, DelayLine, direction
-from shared.messages import MasterState, SlaveState, SlaveTruth
-from shared.scenario import Scenario, ScenarioError
-from shared.sites import MasterSite, SlaveSite
+from teleop_lab.shared.blocks.channel import ChannelParams, DelayLine, direction
+from teleop_lab.shared.messages import MasterState, SlaveState, SlaveTruth
+from teleop_lab.shared.scenario import Scenario, ScenarioError
+from teleop_lab.shared.sites import MasterSite, SlaveSite
 
 
 @dataclass

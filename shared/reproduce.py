@@ -31,11 +31,11 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from shared.analysis import stability  # noqa: E402
-from shared.analysis.metrics import channel_energy, delayed  # noqa: E402
-from shared.results import Result  # noqa: E402
-from shared.scenario import Scenario, load  # noqa: E402
-from shared.sweep import run_case  # noqa: E402
+from teleop_lab.shared.analysis import stability  # noqa: E402
+from teleop_lab.shared.analysis.metrics import channel_energy, delayed  # noqa: E402
+from teleop_lab.shared.results import Result  # noqa: E402
+from teleop_lab.shared.scenario import Scenario, load  # noqa: E402
+from teleop_lab.shared.sweep import run_case  # noqa: E402
 
 MASTER, SLAVE, EST1, EST2 = "tab:blue", "tab:red", "tab:green", "k"
 MAX_POINTS = 5000

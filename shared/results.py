@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.scenario import Scenario
+from teleop_lab.shared.scenario import Scenario
 
 
 class SimulationError(RuntimeError):

@@ -19,10 +19,10 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 
-from shared.blocks.environment import WallParams
-from shared.blocks.operator import OperatorParams
-from shared.blocks.sensors import EncoderParams, ForceSensorParams
-from shared.constraints import Check, NonNeg, Positive
+from teleop_lab.shared.blocks.environment import WallParams
+from teleop_lab.shared.blocks.operator import OperatorParams
+from teleop_lab.shared.blocks.sensors import EncoderParams, ForceSensorParams
+from teleop_lab.shared.constraints import Check, NonNeg, Positive
 
 
 class ScenarioError(ValueError):
@@ -200,7 +200,7 @@ class Scenario:
 
 # --- loading ------------------------------------------------------------------------------------
 
-_BUILTIN = resources.files("shared") / "scenarios"
+_BUILTIN = resources.files("teleop_lab.shared") / "scenarios"
 
 
 def builtin_names() -> list[str]:

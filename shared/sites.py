@@ -18,15 +18,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared import robots
-from shared.blocks.environment import Wall
-from shared.blocks.law import Remote, SlaveOutput
-from shared.blocks.limits import limit_torque
-from shared.blocks.operator import Operator
-from shared.blocks.plant import Plant
-from shared.blocks.sensors import Encoder, ForceSensor
-from shared.config import parse_object
-from shared.factory import (
+from teleop_lab.shared import robots
+from teleop_lab.shared.blocks.environment import Wall
+from teleop_lab.shared.blocks.law import Remote, SlaveOutput
+from teleop_lab.shared.blocks.limits import limit_torque
+from teleop_lab.shared.blocks.operator import Operator
+from teleop_lab.shared.blocks.plant import Plant
+from teleop_lab.shared.blocks.sensors import Encoder, ForceSensor
+from teleop_lab.shared.config import parse_object
+from teleop_lab.shared.factory import (
     base_dir,
     estimator_kind,
     make_estimator,
@@ -38,9 +38,9 @@ from shared.factory import (
     vector,
     with_controller,
 )
-from shared.messages import MasterState, OperatorCommand, SlaveState, SlaveTruth
-from shared.scenario import Scenario, ScenarioError
-from shared.seeds import stream_seed
+from teleop_lab.shared.messages import MasterState, OperatorCommand, SlaveState, SlaveTruth
+from teleop_lab.shared.scenario import Scenario, ScenarioError
+from teleop_lab.shared.seeds import stream_seed
 
 # --- the master site -----------------------------------------------------------------------------
 

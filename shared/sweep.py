@@ -36,17 +36,17 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from shared import experiment
-from shared.analysis import metrics as M
-from shared.analysis import stability
-from shared.analysis.series import Recorder
-from shared.blocks import pd_controller
-from shared.factory import CONTROLLERS, force_scale, matrix, pd_params
+from teleop_lab.shared import experiment
+from teleop_lab.shared.analysis import metrics as M
+from teleop_lab.shared.analysis import stability
+from teleop_lab.shared.analysis.series import Recorder
+from teleop_lab.shared.blocks import pd_controller
+from teleop_lab.shared.factory import CONTROLLERS, force_scale, matrix, pd_params
 
 # The comparison needs a few fields beyond the experiment's series (shared.analysis.series).
-from shared.record.experiment_record import write_experiment_record
-from shared.results import Result, SimulationError, jsonable
-from shared.scenario import Scenario, ScenarioError, load
+from teleop_lab.shared.record.experiment_record import write_experiment_record
+from teleop_lab.shared.results import Result, SimulationError, jsonable
+from teleop_lab.shared.scenario import Scenario, ScenarioError, load
 
 # The comparison needs a few fields beyond the experiment's series (shared.analysis.series).
 EXTRA_MASTER = {"tau_port_m": "tau_port", "f_fb": "f_fb", "e_in_m": "e_in", "e_out_m": "e_out"}

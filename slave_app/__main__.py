@@ -1,5 +1,5 @@
 import sys
 
-from slave_app.service import main
+from teleop_lab.slave_app.service import main
 
 sys.exit(main())

@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import sys
 
-from shared.codec import master_state_decoder
-from shared.factory import estimator_kind
-from shared.messages import SlaveState, SlaveTruth
-from shared.sites import SlaveSite
-from shared.transport.publish import PayloadQueue
-from shared.transport.service import ServiceContext, configure, feed, first_seq, run_service, service_parser
+from teleop_lab.shared.codec import master_state_decoder
+from teleop_lab.shared.factory import estimator_kind
+from teleop_lab.shared.messages import SlaveState, SlaveTruth
+from teleop_lab.shared.sites import SlaveSite
+from teleop_lab.shared.transport.publish import PayloadQueue
+from teleop_lab.shared.transport.service import ServiceContext, configure, feed, first_seq, run_service, service_parser
 
 
 class SlaveAdapter:

@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from shared.blocks.channel import ChannelParams, DelayLine
-from shared.blocks.environment import Wall, WallParams
-from shared.blocks.operator import Operator, OperatorParams
-from shared.blocks.sensors import Encoder, EncoderParams, ForceSensor, ForceSensorParams
+from teleop_lab.shared.blocks.channel import ChannelParams, DelayLine
+from teleop_lab.shared.blocks.environment import Wall, WallParams
+from teleop_lab.shared.blocks.operator import Operator, OperatorParams
+from teleop_lab.shared.blocks.sensors import Encoder, EncoderParams, ForceSensor, ForceSensorParams
 
 DT = 0.001
 

@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from shared import reproduce, sweep
-from shared.factory import CONTROLLERS
-from shared.results import Result
-from shared.scenario import load
-from shared.sites import SlaveSite
+from teleop_lab.shared import reproduce, sweep
+from teleop_lab.shared.factory import CONTROLLERS
+from teleop_lab.shared.results import Result
+from teleop_lab.shared.scenario import load
+from teleop_lab.shared.sites import SlaveSite
 
 FREE = {"wall.enabled": False, "duration": 4.0, "channel.delay": 0.05}
 

@@ -8,11 +8,11 @@ import math
 import numpy as np
 import pytest
 
-from shared import robots
-from shared.blocks.master_controller import MasterImpedance, MasterImpedanceParams
-from shared.blocks.operator import Operator, OperatorParams
-from shared.blocks.plant import Plant
-from shared.blocks.slave_controller import MasterReference, SlaveISMC, SlaveISMCParams
+from teleop_lab.shared import robots
+from teleop_lab.shared.blocks.master_controller import MasterImpedance, MasterImpedanceParams
+from teleop_lab.shared.blocks.operator import Operator, OperatorParams
+from teleop_lab.shared.blocks.plant import Plant
+from teleop_lab.shared.blocks.slave_controller import MasterReference, SlaveISMC, SlaveISMCParams
 
 DT = 0.001
 
@@ -146,7 +146,7 @@ def test_exact_feedforward_beats_the_printed_eq_9_when_the_operator_pushes() -> 
 
 
 def test_passivity_controller_never_lets_a_port_give_out_more_than_the_reference() -> None:
-    from shared.blocks.tdpa_controller import passivity_controller
+    from teleop_lab.shared.blocks.tdpa_controller import passivity_controller
 
     rng = np.random.default_rng(0)
     E_in, E_out, E_ref = np.zeros(2), np.zeros(2), np.zeros(2)
@@ -162,7 +162,7 @@ def test_passivity_controller_never_lets_a_port_give_out_more_than_the_reference
 
 
 def test_wave_transform_is_lossless_and_the_slave_pd_is_solved_exactly() -> None:
-    from shared.blocks.wave_controller import _wave_master_kernel, _wave_slave_kernel
+    from teleop_lab.shared.blocks.wave_controller import _wave_master_kernel, _wave_slave_kernel
 
     b, K_s, B_s = np.array([0.3]), np.array([1.5]), np.array([0.2])
     z = np.zeros(1)
@@ -179,7 +179,7 @@ def test_wave_transform_is_lossless_and_the_slave_pd_is_solved_exactly() -> None
 
 
 def test_pd_damping_design_meets_nunos_condition_at_its_bound() -> None:
-    from shared.blocks.pd_controller import PDParams, design_damping, t_max
+    from teleop_lab.shared.blocks.pd_controller import PDParams, design_damping, t_max
 
     K = np.diag([1.5, 2.5])
     B = design_damping(K, 0.5, floor=np.diag([0.1, 2.0]))

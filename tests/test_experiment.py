@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from shared.experiment import run
-from shared.scenario import load
+from teleop_lab.shared.experiment import run
+from teleop_lab.shared.scenario import load
 
 PAPER = ["paper-1dof", "paper-1dof-delay", "paper-2dof-sine", "paper-2dof-random", "paper-2dof-contact"]
 
@@ -34,7 +34,7 @@ def test_every_paper_scenario_tracks_the_delayed_master(paper_runs: dict[str, di
 
 def test_output_contract(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    proc = subprocess.run([sys.executable, "-m", "shared.cli", "experiment", "--scenario", "paper-2dof-sine",
+    proc = subprocess.run([sys.executable, "-m", "teleop_lab.shared.cli", "experiment", "--scenario", "paper-2dof-sine",
                            "--duration", "4", "--delay", "0.1", "--out", str(out)], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr
     m = json.loads((out / "metrics.json").read_text())

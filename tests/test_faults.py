@@ -23,17 +23,17 @@ import msgspec
 import numpy as np
 import pytest
 
-from shared.codec import (
+from teleop_lab.shared.codec import (
     DecodeError,
     encode,
     master_state_decoder,
     operator_command_decoder,
     slave_state_decoder,
 )
-from shared.messages import MasterState, OperatorCommand, SlaveState
-from shared.scenario import load
-from shared.sites import MasterSite, SlaveSite
-from shared.transport import live_metrics as live
+from teleop_lab.shared.messages import MasterState, OperatorCommand, SlaveState
+from teleop_lab.shared.scenario import load
+from teleop_lab.shared.sites import MasterSite, SlaveSite
+from teleop_lab.shared.transport import live_metrics as live
 from tests.harness.net import wait_for
 from tests.harness.procs import ROOT
 from tests.harness.scripted import Injection, ScriptedMaster

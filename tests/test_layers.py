@@ -4,14 +4,18 @@ import, lazy or under ``TYPE_CHECKING`` included, closes a cycle (docs/architect
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("shared", "master_app", "slave_app", "netem", "web")
+FOLDERS = ("shared", "master_app", "slave_app", "netem", "web")
+NAMESPACE = "teleop_lab"  # installed as teleop_lab.shared, teleop_lab.web, ... (pyproject.toml)
+PACKAGES = (NAMESPACE, *(f"{NAMESPACE}.{f}" for f in FOLDERS))
 
-# Lowest first. A module belongs to the layer of its longest matching prefix.
+# Lowest first, by folder-relative name (``shared.sites`` is ``teleop_lab.shared.sites``). A module
+# belongs to the layer of its longest matching prefix.
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("base", ("shared", "shared.constraints", "shared.seeds", "shared.robots", "shared.messages", "shared.codec",
               "shared.config")),
@@ -28,16 +32,18 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
 
 
 def modules() -> dict[str, Path]:
+    """Every module of the distribution by its installed name."""
     out = {}
-    for pkg in PACKAGES:
-        for path in (ROOT / pkg).rglob("*.py"):
+    for folder in FOLDERS:
+        for path in (ROOT / folder).rglob("*.py"):
             parts = path.relative_to(ROOT).with_suffix("").parts
-            name = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+            name = ".".join((NAMESPACE, *(parts[:-1] if parts[-1] == "__init__" else parts)))
             out[name] = path
     return out
 
 
 def layer_of(module: str) -> int:
+    module = module.removeprefix(NAMESPACE + ".")
     best, rank = -1, -1
     for i, (_, prefixes) in enumerate(LAYERS):
         for p in prefixes:
@@ -132,8 +138,17 @@ def test_no_import_cycle() -> None:
     assert cycles(graph()) == []
 
 
+def test_nothing_imports_a_folder_by_its_bare_name() -> None:
+    """``import shared`` would load the same files a second time, as other modules (from a checkout)."""
+    bare = re.compile(rf"^\s*(from|import) ({'|'.join(FOLDERS)})\b", re.M)
+    files = [*modules().values(), *(p for d in ("tests", "bench", "fuzz") for p in (ROOT / d).rglob("*.py"))]
+    hits = [f"{p.relative_to(ROOT)}: {m.group(0).strip()}" for p in files for m in bare.finditer(p.read_text())]
+    assert hits == []
+
+
 @pytest.mark.parametrize("edge", [("shared.blocks.observer", "shared.sites"), ("shared.sites", "web.app")])
 def test_the_check_sees_an_upward_import(edge: tuple[str, str]) -> None:
+    edge = (f"{NAMESPACE}.{edge[0]}", f"{NAMESPACE}.{edge[1]}")
     g = graph()
     g[edge[0]] = g[edge[0]] | {edge[1]}
     assert any(line.startswith(f"{edge[0]} (") and f"imports {edge[1]} (" in line for line in upward(g))
@@ -141,5 +156,6 @@ def test_the_check_sees_an_upward_import(edge: tuple[str, str]) -> None:
 
 def test_the_check_sees_a_cycle_within_a_layer() -> None:
     g = graph()
-    g["shared.factory"] = g["shared.factory"] | {"shared.sites"}
-    assert ["shared.factory", "shared.sites"] in cycles(g)
+    factory, sites = f"{NAMESPACE}.shared.factory", f"{NAMESPACE}.shared.sites"
+    g[factory] = g[factory] | {sites}
+    assert [factory, sites] in cycles(g)

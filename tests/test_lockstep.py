@@ -8,8 +8,8 @@ from collections.abc import Iterator
 
 import pytest
 
-from shared.factory import CONTROLLERS
-from shared.scenario import builtin_names, load
+from teleop_lab.shared.factory import CONTROLLERS
+from teleop_lab.shared.scenario import builtin_names, load
 from tests.harness import lockstep
 from tests.harness.lockstep import Case
 from tests.harness.router import running_router

@@ -23,8 +23,8 @@ import msgspec
 import pytest
 import zenoh
 
-from shared.messages import SlaveState
-from shared.transport import live_metrics as live
+from teleop_lab.shared.messages import SlaveState
+from teleop_lab.shared.transport import live_metrics as live
 from tests.harness.net import free_port
 from tests.harness.procs import ROOT
 from tests.harness.router import open_session, peer_config
@@ -64,7 +64,7 @@ class MtlsStack(Stack):
     """Master site (router_m, netem, master) and slave site (router_s, slave) joined only by TLS."""
 
     def boot_sites(self, certs: Path) -> MtlsStack:
-        from shared.transport.lockstep import SeqStream
+        from teleop_lab.shared.transport.lockstep import SeqStream
 
         self.m_tcp, self.s_tcp = self.endpoint, f"tcp/127.0.0.1:{free_port()}"
         self.tls = f"tls/127.0.0.1:{free_port()}"

@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 import zenoh
 
-from shared.codec import encode, master_state_decoder, peek_header
-from shared.messages import MasterState, SlaveState
-from shared.transport.keys import Keys
-from shared.transport.publish import PayloadQueue, declare_control_publisher
-from shared.transport.rtloop import RtLoop
+from teleop_lab.shared.codec import encode, master_state_decoder, peek_header
+from teleop_lab.shared.messages import MasterState, SlaveState
+from teleop_lab.shared.transport.keys import Keys
+from teleop_lab.shared.transport.publish import PayloadQueue, declare_control_publisher
+from teleop_lab.shared.transport.rtloop import RtLoop
 from tests.harness.net import free_endpoint, wait_for, zconf
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -58,7 +58,7 @@ Netem = Callable[..., tuple[subprocess.Popen, zenoh.Session]]
 
 @pytest.fixture
 def netem() -> Iterator[Netem]:
-    """Start ``python -m netem ARGS`` listening on a fresh port; returns it and a connected session."""
+    """Start ``python -m teleop_lab.netem ARGS`` listening on a fresh port; returns it and a connected session."""
     procs: list[subprocess.Popen] = []
     sessions: list[zenoh.Session] = []
 
@@ -66,7 +66,7 @@ def netem() -> Iterator[Netem]:
         ep = free_endpoint()
         env = {**os.environ, "PYTHONPATH": str(ROOT)}
         env.pop("TELEOP_DELAY", None)
-        procs.append(subprocess.Popen([sys.executable, "-m", "netem", "-l", ep, *args], cwd=ROOT, env=env))
+        procs.append(subprocess.Popen([sys.executable, "-m", "teleop_lab.netem", "-l", ep, *args], cwd=ROOT, env=env))
         sessions.append(zenoh.open(zconf("-e", ep, "-l", "tcp/127.0.0.1:0")))
         end = time.monotonic() + 120  # start-up is imports; on a loaded 2-core machine that can take a minute
         while not any(r.ok for r in sessions[-1].get(K.netem_config, timeout=0.5)):

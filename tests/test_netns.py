@@ -33,7 +33,7 @@ from pathlib import Path
 import msgspec
 import pytest
 
-from shared.messages import SlaveState
+from teleop_lab.shared.messages import SlaveState
 from tests.harness.sites import (
     DELAY,
     DT,
@@ -80,7 +80,7 @@ def ip(*args: str) -> None:
 
 def teleop_argv() -> list[str]:
     script = Path(sys.executable).with_name("teleop")
-    return [str(script)] if script.exists() else [sys.executable, "-m", "shared.cli"]
+    return [str(script)] if script.exists() else [sys.executable, "-m", "teleop_lab.shared.cli"]
 
 
 @dataclass

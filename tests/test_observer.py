@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from shared.blocks.observer import (
+from teleop_lab.shared.blocks.observer import (
     Estimate,
     Estimator,
     FiniteDifferenceEstimator,

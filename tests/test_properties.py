@@ -13,11 +13,11 @@ import msgspec
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from netem.service import parse_settings
-from shared.blocks.channel import ChannelParams
-from shared.codec import DecodeError, MessageDecoder, encode
-from shared.messages import MasterState, OperatorCommand, SlaveState
-from shared.scenario import ScenarioError, convert_scenario
+from teleop_lab.netem.service import parse_settings
+from teleop_lab.shared.blocks.channel import ChannelParams
+from teleop_lab.shared.codec import DecodeError, MessageDecoder, encode
+from teleop_lab.shared.messages import MasterState, OperatorCommand, SlaveState
+from teleop_lab.shared.scenario import ScenarioError, convert_scenario
 
 FAST = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 DECODERS = [MessageDecoder(MasterState, 2), MessageDecoder(SlaveState, 2), MessageDecoder(OperatorCommand, 2)]

@@ -22,14 +22,14 @@ import pytest
 from mcap.exceptions import McapError
 from mcap.reader import NonSeekingReader, make_reader
 
-from shared.experiment import run, write
-from shared.messages import MasterState
-from shared.record.experiment_record import write_experiment_record
-from shared.record.mcap_reader import read_record
-from shared.record.mcap_writer import RecordWriter
-from shared.record.report import write_report
-from shared.record.schema import codec_for, struct_schema, struct_to_json
-from shared.scenario import load
+from teleop_lab.shared.experiment import run, write
+from teleop_lab.shared.messages import MasterState
+from teleop_lab.shared.record.experiment_record import write_experiment_record
+from teleop_lab.shared.record.mcap_reader import read_record
+from teleop_lab.shared.record.mcap_writer import RecordWriter
+from teleop_lab.shared.record.report import write_report
+from teleop_lab.shared.record.schema import codec_for, struct_schema, struct_to_json
+from teleop_lab.shared.scenario import load
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -93,7 +93,7 @@ def test_report_of_an_experiment_record_gives_the_experiment_metrics(experiment_
 
 _WRITER = """
 import sys, time
-from shared.record.mcap_writer import RecordWriter
+from teleop_lab.shared.record.mcap_writer import RecordWriter
 w = RecordWriter(sys.argv[1], flush_interval=0.5)
 w.metadata("teleop", {"kind": "live"})
 k = 0
@@ -150,7 +150,7 @@ def _free_endpoint() -> str:
 
 
 def _teleop(*args: str, **kw: object) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "shared.cli", *args], cwd=ROOT,
+    return subprocess.Popen([sys.executable, "-m", "teleop_lab.shared.cli", *args], cwd=ROOT,
                             env={**os.environ, "PYTHONPATH": str(ROOT)}, **kw)  # type: ignore[call-overload]
 
 
@@ -201,7 +201,8 @@ def services() -> Iterator[str]:
 def test_lockstep_record_holds_every_message_of_the_experiments_record(tmp_path: Path) -> None:
     """``teleop demo --lockstep --record`` against ``teleop experiment``: the same messages, every field,
     bit for bit (the records' JSON writes floats in their shortest exact form), and every step once."""
-    demo = subprocess.run([sys.executable, "-m", "shared.cli", "demo", "--headless", "--lockstep", "--port", "0",
+    demo = subprocess.run([sys.executable, "-m", "teleop_lab.shared.cli",
+                           "demo", "--headless", "--lockstep", "--port", "0",
                            "--duration", "1.5", "--record", str(tmp_path / "live.mcap")],
                           cwd=ROOT, capture_output=True, text=True, timeout=240)
     assert demo.returncode == 0, demo.stdout[-3000:]
@@ -280,7 +281,7 @@ def test_replay_republishes_under_its_prefix(experiment_out: Path) -> None:
         router.send_signal(signal.SIGINT)
         router.wait(timeout=10)
     assert len(got) > 1000  # 2000 sent; a subscriber that joined late misses the first ones
-    from shared.codec import master_state_decoder
+    from teleop_lab.shared.codec import master_state_decoder
 
     msgs = [master_state_decoder(2).decode(p) for p in got]  # what the services send: validates
     seqs = [m.seq for m in msgs]

@@ -8,7 +8,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from shared import robots
+from teleop_lab.shared import robots
 from tests.harness.data import robot_data_dir
 
 

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from shared.experiment import SimulationError, run
-from shared.loop import build
-from shared.scenario import ScenarioError, builtin_names, load
+from teleop_lab.shared.experiment import SimulationError, run
+from teleop_lab.shared.loop import build
+from teleop_lab.shared.scenario import ScenarioError, builtin_names, load
 
 PAPER = ["paper-1dof", "paper-1dof-delay", "paper-2dof-sine", "paper-2dof-random", "paper-2dof-contact"]
 
@@ -57,12 +57,14 @@ def test_cli_bad_scenario_exits_2_and_writes_nothing(tmp_path: Path) -> None:
     f = tmp_path / "bad.toml"
     f.write_text('base = "paper-1dof"\n[slave]\nK_g = -1.0\n')
     out = tmp_path / "out"
-    proc = subprocess.run([sys.executable, "-m", "shared.cli", "experiment", "--scenario", str(f), "--out", str(out)],
+    proc = subprocess.run([sys.executable, "-m", "teleop_lab.shared.cli",
+                           "experiment", "--scenario", str(f), "--out", str(out)],
                           capture_output=True, text=True)
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == ["error: slave.K_g = -1.0: must be >= 0"]
     assert not out.exists() and list(tmp_path.iterdir()) == [f]
-    proc = subprocess.run([sys.executable, "-m", "shared.cli", "experiment", "--scenario", "paper-1dof",
+    proc = subprocess.run([sys.executable, "-m", "teleop_lab.shared.cli",
+                           "experiment", "--scenario", "paper-1dof",
                            "--delay", "-1", "--out", str(out)], capture_output=True, text=True)
     assert proc.returncode == 2 and "channel.delay = -1.0" in proc.stderr and not out.exists()
 

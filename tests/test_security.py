@@ -17,8 +17,8 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from shared.codec import encode
-from shared.messages import MasterState
+from teleop_lab.shared.codec import encode
+from teleop_lab.shared.messages import MasterState
 from tests.harness.net import wait_for
 from tests.harness.procs import ROOT
 from tests.harness.stack import SCENARIO, K, Stack
@@ -76,7 +76,7 @@ class SecuredStack(Stack):
         return self
 
     def boot_services(self) -> SecuredStack:
-        from shared.transport import live_metrics as live
+        from teleop_lab.shared.transport import live_metrics as live
 
         self.slave_stream, self.stats = live.StreamRecorder(), live.StatsRecorder()
         self._subs = [self.session.declare_subscriber(K.slave_state, self.slave_stream),

@@ -21,12 +21,12 @@ import msgspec
 import numpy as np
 import pytest
 
-from shared.codec import encode, peek_header
-from shared.experiment import jsonable, run, summary_line
-from shared.messages import SCHEMA_VERSION, MasterState, OperatorCommand, SlaveState, SlaveTruth
-from shared.scenario import load
-from shared.transport import live_metrics as live
-from shared.transport.publish import declare_control_publisher
+from teleop_lab.shared.codec import encode, peek_header
+from teleop_lab.shared.experiment import jsonable, run, summary_line
+from teleop_lab.shared.messages import SCHEMA_VERSION, MasterState, OperatorCommand, SlaveState, SlaveTruth
+from teleop_lab.shared.scenario import load
+from teleop_lab.shared.transport import live_metrics as live
+from teleop_lab.shared.transport.publish import declare_control_publisher
 from tests.harness.net import free_port, wait_for
 from tests.harness.procs import ROOT
 from tests.harness.stack import DELAY, SCENARIO, K, Stack, peak
@@ -186,7 +186,8 @@ def _on_port(port: int) -> list[int]:
 
 
 def _demo(port: int, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "shared.cli", "demo", "--headless", "--port", str(port), *args],
+    return subprocess.run([sys.executable, "-m", "teleop_lab.shared.cli",
+                           "demo", "--headless", "--port", str(port), *args],
                           cwd=ROOT, capture_output=True, text=True, timeout=180)
 
 
@@ -219,7 +220,7 @@ def test_demo_headless_duration(tmp_path: Path) -> None:
 
 def test_demo_stops_on_sigterm(tmp_path: Path) -> None:
     port = free_port()
-    demo = subprocess.Popen([sys.executable, "-m", "shared.cli", "demo", "--headless", "--port", str(port)],
+    demo = subprocess.Popen([sys.executable, "-m", "teleop_lab.shared.cli", "demo", "--headless", "--port", str(port)],
                             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         # next() on a generator stops at the first matching line; a list would read to EOF, i.e. forever.

@@ -10,8 +10,8 @@ import sys
 import numpy as np
 import pytest
 
-from shared.analysis import stability
-from shared.scenario import load
+from teleop_lab.shared.analysis import stability
+from teleop_lab.shared.scenario import load
 
 TABLE_1 = stability.LlewellynGains(C_bar_m=0.2, M_bar_s=0.0005, C_bar_s=0.15, K_bar_s=1.5, k_p=1.0, k_f=0.1)
 
@@ -45,7 +45,7 @@ def test_paper_case_1_at_2_s_fails_the_criterion() -> None:
 
 
 def test_teleop_stability_prints_the_llewellyn_object() -> None:
-    out = subprocess.run([sys.executable, "-m", "shared.cli", "stability", "--scenario", "paper-1dof"],
+    out = subprocess.run([sys.executable, "-m", "teleop_lab.shared.cli", "stability", "--scenario", "paper-1dof"],
                          capture_output=True, text=True, check=True).stdout
     report = json.loads(out)
     assert {"band_hz", "holds", "t_max_s"} <= set(report)

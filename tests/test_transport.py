@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 import zenoh
 
-from shared.codec import (
+from teleop_lab.shared.codec import (
     DecodeError,
     DropCounter,
     encode,
@@ -30,11 +30,11 @@ from shared.codec import (
     operator_command_decoder,
     peek_header,
 )
-from shared.messages import SCHEMA_VERSION, MasterState, OperatorCommand, SlaveState
-from shared.transport.keys import Keys
-from shared.transport.publish import LatestValue, PayloadQueue, declare_control_publisher, stats_publisher
-from shared.transport.rtloop import LoopStats, RtLoop, percentiles
-from shared.transport.service import SimClock
+from teleop_lab.shared.messages import SCHEMA_VERSION, MasterState, OperatorCommand, SlaveState
+from teleop_lab.shared.transport.keys import Keys
+from teleop_lab.shared.transport.publish import LatestValue, PayloadQueue, declare_control_publisher, stats_publisher
+from teleop_lab.shared.transport.rtloop import LoopStats, RtLoop, percentiles
+from teleop_lab.shared.transport.service import SimClock
 from tests.harness.net import free_endpoint, wait_for, zconf
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -231,7 +231,7 @@ def test_latest_value_and_queue() -> None:
 def test_router_process_routes_and_stops_cleanly() -> None:
     ep = free_endpoint()
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen([sys.executable, "-m", "shared.transport.router", "-l", ep],
+    proc = subprocess.Popen([sys.executable, "-m", "teleop_lab.shared.transport.router", "-l", ep],
                             cwd=ROOT, env=env, stdout=subprocess.PIPE, text=True)
     try:
         line = proc.stdout.readline()
@@ -266,7 +266,8 @@ def test_services_import_neither_plotting_nor_progress_bars() -> None:
     import subprocess
     import sys
 
-    code = ("import sys, master_app.service, slave_app.service, netem.service, shared.transport.router; "
+    code = ("import sys, teleop_lab.master_app.service, teleop_lab.slave_app.service, teleop_lab.netem.service, "
+            "teleop_lab.shared.transport.router; "
             "print(sorted(m for m in ('matplotlib', 'tqdm', 'viser') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
     assert out.stdout.strip() == "[]", out.stdout

@@ -22,16 +22,16 @@ import pytest
 import viser
 import zenoh
 
-from shared.codec import encode, master_state_decoder, operator_command_decoder, slave_state_decoder
-from shared.messages import MasterState, OperatorCommand, SlaveState
-from shared.record.mcap_reader import read_record
-from shared.scenario import load
-from shared.transport import live_metrics as live
-from shared.transport.keys import Keys
+from teleop_lab.shared.codec import encode, master_state_decoder, operator_command_decoder, slave_state_decoder
+from teleop_lab.shared.messages import MasterState, OperatorCommand, SlaveState
+from teleop_lab.shared.record.mcap_reader import read_record
+from teleop_lab.shared.scenario import load
+from teleop_lab.shared.transport import live_metrics as live
+from teleop_lab.shared.transport.keys import Keys
+from teleop_lab.web.app import WebApp
+from teleop_lab.web.bus import Bus
 from tests.harness.net import free_port, zconf
 from tests.harness.web import FLAGS, Collector, WebStack, chromium_or_skip, fake_proxy, step, wait_for
-from web.app import WebApp
-from web.bus import Bus
 
 ROOT = Path(__file__).resolve().parents[1]
 

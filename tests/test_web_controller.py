@@ -19,20 +19,20 @@ import numpy as np
 import pytest
 import zenoh
 
-from shared.blocks.ismc import IsmcMaster, IsmcSlave
-from shared.blocks.pd_controller import PDMaster, PDSlave
-from shared.blocks.plant import PlantState
-from shared.codec import peek_header
-from shared.factory import with_controller
-from shared.scenario import load
-from shared.sites import MasterSite, SlaveSite
-from shared.transport import live_metrics as live
-from shared.transport.keys import Keys
+from teleop_lab.shared.blocks.ismc import IsmcMaster, IsmcSlave
+from teleop_lab.shared.blocks.pd_controller import PDMaster, PDSlave
+from teleop_lab.shared.blocks.plant import PlantState
+from teleop_lab.shared.codec import peek_header
+from teleop_lab.shared.factory import with_controller
+from teleop_lab.shared.scenario import load
+from teleop_lab.shared.sites import MasterSite, SlaveSite
+from teleop_lab.shared.transport import live_metrics as live
+from teleop_lab.shared.transport.keys import Keys
+from teleop_lab.web.status import controller_text, running
 from tests.harness.net import free_port, wait_for
 from tests.harness.stack import DELAY, K, Stack
 from tests.harness.web import Collector, WebStack, step, zconf
 from tests.harness.web import wait_for as wait_for_what
-from web.status import controller_text, running
 
 
 @pytest.fixture
@@ -157,8 +157,8 @@ def test_page_labels_follow_the_sites_reports(web_sessions, tmp_path: Path) -> N
     mismatch called out; the Apply button's action sends to both sites, a refused kind sends nothing."""
     import viser
 
-    from web.app import WebApp
-    from web.bus import Bus
+    from teleop_lab.web.app import WebApp
+    from teleop_lab.web.bus import Bus
 
     page_s, test_s = web_sessions
     keys = Keys("ctrltest")
@@ -362,7 +362,7 @@ def test_web_record_names_the_controller_the_sites_run(web_sessions, scenario, t
     """After a switch, the record button's metadata says what runs (pd), not the start-up scenario's law."""
     from mcap.reader import make_reader
 
-    from web.record import WebRecorder
+    from teleop_lab.web.record import WebRecorder
 
     page, _ = web_sessions
     rec = WebRecorder(page, Keys("teleop"), tmp_path, scenario, running=lambda: "pd")

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import viser
 
-from shared import robots
+from teleop_lab.shared import robots
+from teleop_lab.web.scene import RobotView
 from tests.harness.data import robot_data_dir
 from tests.harness.net import free_port
-from web.scene import RobotView
 
 
 @pytest.mark.skipif(robot_data_dir() is None, reason="example-robot-data is not installed")

@@ -14,11 +14,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from shared.blocks.environment import WallParams
-from shared.factory import with_controller
-from shared.scenario import Scenario
-from web.bus import Bus
-from web.record import WebRecorder
+from teleop_lab.shared.blocks.environment import WallParams
+from teleop_lab.shared.factory import with_controller
+from teleop_lab.shared.scenario import Scenario
+from teleop_lab.web.bus import Bus
+from teleop_lab.web.record import WebRecorder
 
 PRESETS = ("off", "sine", "random", "step")
 OBSERVERS = ("super-twisting", "finite-difference")

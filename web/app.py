@@ -20,19 +20,24 @@ import numpy as np
 import viser
 import zenoh
 
-from shared.factory import CONTROLLERS, make_robot
-from shared.messages import MasterState, SlaveState, SlaveTruth
-from shared.robots import Robot
-from shared.scenario import Scenario, ScenarioError, load
-from shared.transport.keys import Keys
-from shared.transport.zenoh_cli import add_zenoh_arguments, config_from_args, install_stop_handlers, keys_from_args
-from web import scene as sc
-from web.actions import OBSERVERS, PRESETS, Actions, Notice, Task, format_netem
-from web.bus import Bus
-from web.plots import LivePlot, PlotSpec
-from web.record import WebRecorder
-from web.replay import ReplayPanel
-from web.status import controller_text, delays, network_label, running, status_markdown
+from teleop_lab.shared.factory import CONTROLLERS, make_robot
+from teleop_lab.shared.messages import MasterState, SlaveState, SlaveTruth
+from teleop_lab.shared.robots import Robot
+from teleop_lab.shared.scenario import Scenario, ScenarioError, load
+from teleop_lab.shared.transport.keys import Keys
+from teleop_lab.shared.transport.zenoh_cli import (
+    add_zenoh_arguments,
+    config_from_args,
+    install_stop_handlers,
+    keys_from_args,
+)
+from teleop_lab.web import scene as sc
+from teleop_lab.web.actions import OBSERVERS, PRESETS, Actions, Notice, Task, format_netem
+from teleop_lab.web.bus import Bus
+from teleop_lab.web.plots import LivePlot, PlotSpec
+from teleop_lab.web.record import WebRecorder
+from teleop_lab.web.replay import ReplayPanel
+from teleop_lab.web.status import controller_text, delays, network_label, running, status_markdown
 
 INTRO = """\
 **Bilateral teleoperation across a delayed network.**

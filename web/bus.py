@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from shared.codec import (
+from teleop_lab.shared.codec import (
     DecodeError,
     encode,
     master_state_decoder,
@@ -26,8 +26,8 @@ from shared.codec import (
     slave_state_decoder,
     slave_truth_decoder,
 )
-from shared.messages import MasterState, OperatorCommand, SlaveState, SlaveTruth
-from shared.transport.keys import Keys
+from teleop_lab.shared.messages import MasterState, OperatorCommand, SlaveState, SlaveTruth
+from teleop_lab.shared.transport.keys import Keys
 
 
 @dataclass(frozen=True)

@@ -24,8 +24,8 @@ from typing import Any
 
 import zenoh
 
-from shared.transport.keys import Keys
-from shared.transport.recorder import LiveRecording
+from teleop_lab.shared.transport.keys import Keys
+from teleop_lab.shared.transport.recorder import LiveRecording
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,7 @@ from typing import Any
 
 import viser
 
-from web.bus import Bus
+from teleop_lab.web.bus import Bus
 
 #: Speeds offered in the page (the player takes any positive speed over Zenoh).
 SPEEDS = ("0.1", "0.25", "0.5", "1", "2", "5", "10")

@@ -19,9 +19,9 @@ import numpy as np
 import pinocchio as pin
 import viser
 
-from shared import robots
-from shared.blocks.environment import WallParams
-from shared.robots import Robot
+from teleop_lab.shared import robots
+from teleop_lab.shared.blocks.environment import WallParams
+from teleop_lab.shared.robots import Robot
 
 MASTER_COLOR = (45, 110, 220)
 SLAVE_COLOR = (235, 120, 30)

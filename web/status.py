@@ -9,8 +9,8 @@ import math
 import time
 from dataclasses import dataclass
 
-from shared.messages import MasterState, SlaveState
-from web.bus import Bus, StreamCounter
+from teleop_lab.shared.messages import MasterState, SlaveState
+from teleop_lab.web.bus import Bus, StreamCounter
 
 SERVICES = ("master", "slave", "netem", "router")
 

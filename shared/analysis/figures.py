@@ -15,7 +15,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from shared.analysis.metrics import delayed  # noqa: E402
+from teleop_lab.shared.analysis.metrics import delayed  # noqa: E402
 
 MASTER, SLAVE, EST, FD, REF = "tab:blue", "tab:red", "tab:green", "tab:gray", "k"
 MAX_POINTS = 6000

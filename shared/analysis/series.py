@@ -10,7 +10,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from shared.messages import MasterState, SlaveState, SlaveTruth
+from teleop_lab.shared.messages import MasterState, SlaveState, SlaveTruth
 
 # Series name -> message field. Master fields are prefixed m_, slave fields s_.
 MASTER_FIELDS = {"q_m": "q", "dq_m": "dq", "ddq_m": "ddq", "f_h": "f_h", "tau_h": "tau_h",

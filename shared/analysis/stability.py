@@ -81,7 +81,7 @@ def check(joints: list[LlewellynGains], band_hz: float, delay_s: float) -> Llewe
 
 def gains_of(scenario) -> list[LlewellynGains]:  # noqa: ANN001 - a shared.scenario.Scenario
     """Per-joint diagonal gains of a scenario (its master and slave impedances, ``K_p``, ``K_f``)."""
-    from shared.factory import make_robot, matrix
+    from teleop_lab.shared.factory import make_robot, matrix
 
     robot = make_robot(scenario.master.robot, "master")
     n, task_dim = robot.n, robot.task_dim
@@ -105,7 +105,7 @@ def report_dict(scenario) -> dict:  # noqa: ANN001
 
 
 def main(argv: list[str] | None = None) -> int:
-    from shared.scenario import ScenarioError, load
+    from teleop_lab.shared.scenario import ScenarioError, load
 
     ap = argparse.ArgumentParser(prog="teleop stability", description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", required=True, help="built-in name or TOML file")

@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from shared.analysis import metrics, stability
-from shared.factory import matrix
-from shared.scenario import Scenario
+from teleop_lab.shared.analysis import metrics, stability
+from teleop_lab.shared.factory import matrix
+from teleop_lab.shared.scenario import Scenario
 
 
 def run_metrics(scenario: Scenario, series: dict[str, np.ndarray],

@@ -14,7 +14,7 @@ from collections import deque
 from dataclasses import dataclass, replace
 from typing import Generic, TypeVar
 
-from shared.seeds import stream_seed
+from teleop_lab.shared.seeds import stream_seed
 
 Item = TypeVar("Item")
 

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.constraints import NonNeg
+from teleop_lab.shared.constraints import NonNeg
 
 
 @dataclass(frozen=True)

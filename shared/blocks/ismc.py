@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from shared import robots
-from shared.blocks.law import MasterOutput, Remote, SlaveOutput
-from shared.blocks.master_controller import MasterImpedance, MasterImpedanceParams
-from shared.blocks.slave_controller import MasterReference, SlaveISMC, SlaveISMCParams, SlaveISMCState
-from shared.robots import Robot
+from teleop_lab.shared import robots
+from teleop_lab.shared.blocks.law import MasterOutput, Remote, SlaveOutput
+from teleop_lab.shared.blocks.master_controller import MasterImpedance, MasterImpedanceParams
+from teleop_lab.shared.blocks.slave_controller import MasterReference, SlaveISMC, SlaveISMCParams, SlaveISMCState
+from teleop_lab.shared.robots import Robot
 
 
 class IsmcMaster:

@@ -17,9 +17,9 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from shared import robots
-from shared.blocks.smallmat import mtv, mv
-from shared.robots import Robot
+from teleop_lab.shared import robots
+from teleop_lab.shared.blocks.smallmat import mtv, mv
+from teleop_lab.shared.robots import Robot
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ from typing import Annotated, Literal
 import numpy as np
 from numba import njit
 
-from shared.constraints import Check, NonNeg, Positive
+from teleop_lab.shared.constraints import Check, NonNeg, Positive
 
 SignalKind = Literal["off", "coupling", "sine", "random", "step", "chirp"]
 

@@ -9,8 +9,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared import robots
-from shared.robots import Robot
+from teleop_lab.shared import robots
+from teleop_lab.shared.robots import Robot
 
 
 @dataclass(frozen=True, slots=True)

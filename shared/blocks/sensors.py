@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.constraints import NonNeg, NonNegInt
+from teleop_lab.shared.constraints import NonNeg, NonNegInt
 
 _BLOCK = 4096
 

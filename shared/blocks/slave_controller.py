@@ -28,9 +28,9 @@ from typing import Literal, NamedTuple
 import numpy as np
 from numba import njit
 
-from shared import robots
-from shared.blocks.smallmat import mtv, mv
-from shared.robots import Robot
+from teleop_lab.shared import robots
+from teleop_lab.shared.blocks.smallmat import mtv, mv
+from teleop_lab.shared.robots import Robot
 
 Feedforward = Literal["exact", "paper"]
 

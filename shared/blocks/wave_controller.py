@@ -31,8 +31,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from shared.blocks.law import MasterOutput, Remote, SlaveOutput, gravity, task_force
-from shared.robots import Robot
+from teleop_lab.shared.blocks.law import MasterOutput, Remote, SlaveOutput, gravity, task_force
+from teleop_lab.shared.robots import Robot
 
 
 @dataclass(frozen=True)

@@ -12,21 +12,24 @@ import os
 import sys
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "experiment": ("shared.experiment", "run a scenario in process on a simulated clock"),
-    "reproduce": ("shared.reproduce", "regenerate the paper's figures 3-14 and docs/results.md from simulation"),
-    "sweep": ("shared.sweep", "controllers x delays x seeds in parallel: CSV and plots against delay"),
-    "stability": ("shared.analysis.stability", "Llewellyn absolute stability check (eq. 39)"),
-    "demo": ("shared.cli.demo", "router, master, slave, netem and web as processes on this machine"),
-    "master": ("master_app.service", "the master site service (1 kHz, over Zenoh)"),
-    "slave": ("slave_app.service", "the slave site service (1 kHz, over Zenoh)"),
-    "netem": ("netem.service", "the constant-delay proxy between master and slave"),
-    "router": ("shared.transport.router", "a Zenoh router in Python"),
-    "web": ("web.app", "the viser virtual operator and live visualizer"),
-    "record": ("shared.cli.records:record_main", "record a distributed run's Zenoh streams into MCAP"),
-    "replay": ("shared.cli.records:replay_main", "play an MCAP record into the web UI (slider, play/pause)"),
-    "report": ("shared.cli.records:report_main", "metrics.json and figures from an MCAP record"),
+    "experiment": ("teleop_lab.shared.experiment", "run a scenario in process on a simulated clock"),
+    "reproduce": ("teleop_lab.shared.reproduce", "the paper's figures 3-14 and docs/results.md from simulation"),
+    "sweep": ("teleop_lab.shared.sweep", "controllers x delays x seeds in parallel: CSV and plots against delay"),
+    "stability": ("teleop_lab.shared.analysis.stability", "Llewellyn absolute stability check (eq. 39)"),
+    "demo": ("teleop_lab.shared.cli.demo", "router, master, slave, netem and web as processes on this machine"),
+    "master": ("teleop_lab.master_app.service", "the master site service (1 kHz, over Zenoh)"),
+    "slave": ("teleop_lab.slave_app.service", "the slave site service (1 kHz, over Zenoh)"),
+    "netem": ("teleop_lab.netem.service", "the constant-delay proxy between master and slave"),
+    "router": ("teleop_lab.shared.transport.router", "a Zenoh router in Python"),
+    "web": ("teleop_lab.web.app", "the viser virtual operator and live visualizer"),
+    "record": ("teleop_lab.shared.cli.records:record_main", "record a distributed run's Zenoh streams into MCAP"),
+    "replay": ("teleop_lab.shared.cli.records:replay_main", "play an MCAP record into the web UI (slider, play/pause)"),
+    "report": ("teleop_lab.shared.cli.records:report_main", "metrics.json and figures from an MCAP record"),
 }
 
+
+# What an extra of the distribution brings (the services' image has none): module -> what to install.
+OPTIONAL = {"matplotlib": "teleop-lab[analysis]"}
 
 LONG_RUNNING = {"master", "slave", "netem", "router", "web", "record", "replay"}
 
@@ -48,7 +51,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"teleop: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
     module_name, _, function = COMMANDS[name][0].partition(":")
-    rc = int(getattr(importlib.import_module(module_name), function or "main")(rest) or 0)
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        if exc.name not in OPTIONAL:
+            raise
+        print(f"teleop {name} needs {exc.name}, which is not installed: pip install '{OPTIONAL[exc.name]}'",
+              file=sys.stderr)
+        return 2
+    rc = int(getattr(module, function or "main")(rest) or 0)
     if name in LONG_RUNNING:
         # The program has closed its Zenoh session and files; what is left is interpreter teardown
         # (module garbage collection: 0.4-1 s with numba and Pinocchio loaded), which would make

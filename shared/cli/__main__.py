@@ -1,7 +1,7 @@
-"""``python -m shared.cli``: the ``teleop`` console script."""
+"""``python -m teleop_lab.shared.cli``: the ``teleop`` console script."""
 
 import sys
 
-from shared.cli import main
+from teleop_lab.shared.cli import main
 
 sys.exit(main())

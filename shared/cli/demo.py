@@ -1,6 +1,6 @@
 """``teleop demo``: router, netem, slave, master (and web) as processes on this machine.
 
-Each program runs as ``python -m shared.cli <command>`` in its own process group, connected to the
+Each program runs as ``python -m teleop_lab.shared.cli <command>`` in its own process group, connected to the
 router on ``tcp/127.0.0.1:<port>``; their output is forwarded line by line as ``[master] ...``.
 Ctrl-C or SIGTERM stops them all (SIGTERM, then SIGKILL after a grace period, within 2 s); so does
 a child that dies unexpectedly, reported, with exit status 1. With ``--duration`` the demo stops
@@ -25,13 +25,13 @@ from dataclasses import dataclass
 import msgspec
 import zenoh
 
-from shared.analysis.series import Recorder
-from shared.messages import MasterState, SlaveState, SlaveTruth
-from shared.scenario import Scenario, ScenarioError, load
-from shared.transport import live_metrics as live
-from shared.transport.keys import Keys
-from shared.transport.lockstep import SeqStream
-from shared.transport.zenoh_cli import install_stop_handlers
+from teleop_lab.shared.analysis.series import Recorder
+from teleop_lab.shared.messages import MasterState, SlaveState, SlaveTruth
+from teleop_lab.shared.scenario import Scenario, ScenarioError, load
+from teleop_lab.shared.transport import live_metrics as live
+from teleop_lab.shared.transport.keys import Keys
+from teleop_lab.shared.transport.lockstep import SeqStream
+from teleop_lab.shared.transport.zenoh_cli import install_stop_handlers
 
 # SIGTERM to SIGKILL. A service has closed its session ~10 ms after SIGTERM; what follows is the
 # interpreter's teardown (0.3-1 s on a loaded 2-core machine, module GC), harmless to cut short. 1 s
@@ -75,7 +75,7 @@ class Child:
 
 def start(name: str, args: list[str], url_seen: threading.Event | None = None) -> Child:
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "shared.cli", name, *args], stdout=subprocess.PIPE,
+    proc = subprocess.Popen([sys.executable, "-m", "teleop_lab.shared.cli", name, *args], stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True, env=env,
                             start_new_session=True, preexec_fn=_child_setup)
 
@@ -312,8 +312,8 @@ def run_lockstep(args: argparse.Namespace, scenario: Scenario, session: zenoh.Se
             for sub in subs:
                 sub.undeclare()
             # Imported here: only this summary needs the experiment's metrics (and their plotting imports).
-            from shared.analysis.summary import run_metrics, summary_line
-            from shared.results import jsonable
+            from teleop_lab.shared.analysis.summary import run_metrics, summary_line
+            from teleop_lab.shared.results import jsonable
 
             kept = (streams[k].messages()[:steps] for k in ("master", "slave", "truth"))
             m = run_metrics(scenario, lockstep_series(*kept, dt=scenario.dt),

@@ -12,16 +12,21 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from shared.record.mcap_reader import Record
-    from shared.scenario import Scenario
+    from teleop_lab.shared.record.mcap_reader import Record
+    from teleop_lab.shared.scenario import Scenario
 
 
 def record_main(argv: list[str] | None = None) -> int:
     """``teleop record --out FILE [--duration S] [zenoh flags]``."""
     import zenoh
 
-    from shared.transport.recorder import LiveRecording
-    from shared.transport.zenoh_cli import add_zenoh_arguments, config_from_args, install_stop_handlers, keys_from_args
+    from teleop_lab.shared.transport.recorder import LiveRecording
+    from teleop_lab.shared.transport.zenoh_cli import (
+        add_zenoh_arguments,
+        config_from_args,
+        install_stop_handlers,
+        keys_from_args,
+    )
 
     ap = argparse.ArgumentParser(prog="teleop record", description="Record a distributed run's Zenoh streams "
                                  "into an MCAP file (stops on Ctrl-C/SIGTERM or after --duration).")
@@ -43,7 +48,7 @@ def record_main(argv: list[str] | None = None) -> int:
         keys = keys_from_args(args)
         scenario = None
         if args.scenario:
-            from shared.scenario import load
+            from teleop_lab.shared.scenario import load
             scenario = load(args.scenario)
     except ValueError as exc:  # ScenarioError is a ValueError
         print(f"error: {exc}", file=sys.stderr)
@@ -81,11 +86,16 @@ def replay_main(argv: list[str] | None = None) -> int:
     """
     import zenoh
 
-    from shared.record.mcap_reader import read_record
-    from shared.scenario import ScenarioError
-    from shared.transport.player import Player, default_topics, events_of
-    from shared.transport.zenoh_cli import add_zenoh_arguments, config_from_args, install_stop_handlers, keys_from_args
-    from web.app import Page, add_page_arguments, page_argument_error
+    from teleop_lab.shared.record.mcap_reader import read_record
+    from teleop_lab.shared.scenario import ScenarioError
+    from teleop_lab.shared.transport.player import Player, default_topics, events_of
+    from teleop_lab.shared.transport.zenoh_cli import (
+        add_zenoh_arguments,
+        config_from_args,
+        install_stop_handlers,
+        keys_from_args,
+    )
+    from teleop_lab.web.app import Page, add_page_arguments, page_argument_error
 
     ap = argparse.ArgumentParser(prog="teleop replay", description="Play a record onto Zenoh and show it in "
                                  "the web UI (time slider, play/pause, speed).")
@@ -158,7 +168,7 @@ def replay_main(argv: list[str] | None = None) -> int:
 
 def _replay_scenario(rec: Record, name: str | None) -> Scenario:
     """The scenario whose robots the replay page draws: ``--scenario``, the record's, or a paper one."""
-    from shared.scenario import load
+    from teleop_lab.shared.scenario import load
 
     if name:
         return load(name)
@@ -179,7 +189,7 @@ def _replay_scenario(rec: Record, name: str | None) -> Scenario:
 
 def report_main(argv: list[str] | None = None) -> int:
     """``teleop report FILE --out DIR``."""
-    from shared.record.report import ReportError, write_report
+    from teleop_lab.shared.record.report import ReportError, write_report
 
     ap = argparse.ArgumentParser(prog="teleop report", description="metrics.json and figures from a record, "
                                  "by the same code as teleop experiment.")

@@ -20,11 +20,11 @@ from typing import Any
 import msgspec
 from mcap.writer import CompressionType
 
-from shared.analysis.series import MASTER_FIELDS, SLAVE_FIELDS, SLAVE_FLAGS, TRUTH_FIELDS
-from shared.messages import MasterState, SlaveState, SlaveTruth
-from shared.record.mcap_writer import RecordWriter, hosts, record_info, versions
-from shared.record.schema import struct_to_json, topic_name
-from shared.results import Result
+from teleop_lab.shared.analysis.series import MASTER_FIELDS, SLAVE_FIELDS, SLAVE_FLAGS, TRUTH_FIELDS
+from teleop_lab.shared.messages import MasterState, SlaveState, SlaveTruth
+from teleop_lab.shared.record.mcap_writer import RecordWriter, hosts, record_info, versions
+from teleop_lab.shared.record.schema import struct_to_json, topic_name
+from teleop_lab.shared.results import Result
 
 MASTER_TOPIC, SLAVE_TOPIC = topic_name("master/state"), topic_name("slave/state")
 TRUTH_TOPIC = topic_name("slave/truth")

@@ -18,7 +18,7 @@ import msgspec
 from mcap.records import Channel, DataEnd, Footer, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
-from shared.record.schema import codec_for, key_suffix
+from teleop_lab.shared.record.schema import codec_for, key_suffix
 
 
 @dataclass
@@ -84,7 +84,7 @@ class Record:
         raw = self.metadata.get("scenario", {}).get("json")
         if raw is None:
             return None
-        from shared.scenario import convert_scenario  # only here: reading a record needs no scenario code
+        from teleop_lab.shared.scenario import convert_scenario  # only here: reading a record needs no scenario code
 
         return convert_scenario(json.loads(raw))
 

@@ -26,7 +26,7 @@ from typing import Any
 
 from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, Writer
 
-from shared.record.schema import (
+from teleop_lab.shared.record.schema import (
     GENERIC_SCHEMA,
     MESSAGE_ENCODING,
     SCHEMA_ENCODING,

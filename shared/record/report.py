@@ -24,13 +24,13 @@ from typing import Any
 
 import numpy as np
 
-from shared.analysis import figures, metrics
-from shared.analysis.outdir import atomic_files
-from shared.analysis.series import MASTER_FIELDS, Recorder
-from shared.analysis.summary import run_metrics
-from shared.messages import MasterState, SlaveState
-from shared.record.mcap_reader import Record, read_record
-from shared.results import jsonable  # the experiment's own rounding, so files compare equal
+from teleop_lab.shared.analysis import figures, metrics
+from teleop_lab.shared.analysis.outdir import atomic_files
+from teleop_lab.shared.analysis.series import MASTER_FIELDS, Recorder
+from teleop_lab.shared.analysis.summary import run_metrics
+from teleop_lab.shared.messages import MasterState, SlaveState
+from teleop_lab.shared.record.mcap_reader import Record, read_record
+from teleop_lab.shared.results import jsonable  # the experiment's own rounding, so files compare equal
 
 
 class ReportError(ValueError):

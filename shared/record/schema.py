@@ -17,7 +17,7 @@ from typing import Any
 
 import msgspec
 
-from shared.messages import SCHEMA_VERSION, MasterState, OperatorCommand, SlaveState, SlaveTruth
+from teleop_lab.shared.messages import SCHEMA_VERSION, MasterState, OperatorCommand, SlaveState, SlaveTruth
 
 MESSAGE_ENCODING = "json"
 SCHEMA_ENCODING = "jsonschema"

@@ -21,8 +21,8 @@ import time
 import numpy as np
 import zenoh
 
-from shared.analysis.series import SLAVE_FIELDS, SLAVE_FLAGS, TRUTH_FIELDS
-from shared.codec import DecodeError, slave_state_decoder, slave_truth_decoder
+from teleop_lab.shared.analysis.series import SLAVE_FIELDS, SLAVE_FLAGS, TRUTH_FIELDS
+from teleop_lab.shared.codec import DecodeError, slave_state_decoder, slave_truth_decoder
 
 
 class StreamRecorder:

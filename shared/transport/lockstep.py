@@ -28,8 +28,8 @@ from collections.abc import Callable
 import msgspec
 import zenoh
 
-from shared.codec import DecodeError, peek_header
-from shared.transport.publish import declare_control_publisher
+from teleop_lab.shared.codec import DecodeError, peek_header
+from teleop_lab.shared.transport.publish import declare_control_publisher
 
 log = logging.getLogger("teleop.lockstep")
 

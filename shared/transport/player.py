@@ -26,10 +26,10 @@ from typing import Any
 
 import zenoh
 
-from shared.record.mcap_reader import Record
-from shared.record.schema import codec_for, key_suffix
-from shared.transport.keys import Keys
-from shared.transport.publish import declare_control_publisher
+from teleop_lab.shared.record.mcap_reader import Record
+from teleop_lab.shared.record.schema import codec_for, key_suffix
+from teleop_lab.shared.transport.keys import Keys
+from teleop_lab.shared.transport.publish import declare_control_publisher
 
 log = logging.getLogger("teleop.replay")
 

@@ -29,9 +29,9 @@ from typing import Any
 import msgspec
 import zenoh
 
-from shared.record.mcap_writer import RecordWriter
-from shared.record.schema import SEQUENCED, UNDECODABLE_SCHEMA, codec_for, json_encode, topic_name
-from shared.transport.keys import Keys
+from teleop_lab.shared.record.mcap_writer import RecordWriter
+from teleop_lab.shared.record.schema import SEQUENCED, UNDECODABLE_SCHEMA, codec_for, json_encode, topic_name
+from teleop_lab.shared.transport.keys import Keys
 
 log = logging.getLogger("teleop.record")
 
@@ -292,8 +292,8 @@ class LiveRecording:
         Blocks for up to two seconds (the proxy's query): call it off any Zenoh callback and off
         a UI's update loop. Raises OSError if the file cannot be created.
         """
-        from shared.record.experiment_record import scenario_metadata
-        from shared.record.mcap_writer import hosts, record_info, versions
+        from teleop_lab.shared.record.experiment_record import scenario_metadata
+        from teleop_lab.shared.record.mcap_writer import hosts, record_info, versions
 
         writer = RecordWriter(self.path, flush_interval=self.flush_interval)
         self.writer = writer

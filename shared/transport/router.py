@@ -14,7 +14,12 @@ import threading
 
 import zenoh
 
-from shared.transport.zenoh_cli import add_zenoh_arguments, config_from_args, install_stop_handlers, keys_from_args
+from teleop_lab.shared.transport.zenoh_cli import (
+    add_zenoh_arguments,
+    config_from_args,
+    install_stop_handlers,
+    keys_from_args,
+)
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 log = logging.getLogger("teleop.router")

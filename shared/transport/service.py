@@ -18,14 +18,19 @@ from typing import Any, Protocol, TypeVar
 import msgspec
 import zenoh
 
-from shared.codec import DecodeError, DropCounter, encode
-from shared.scenario import Scenario, ScenarioError, load
-from shared.scenario_flags import add_override_flags, overrides_from
-from shared.transport.keys import Keys
-from shared.transport.lockstep import SiteClock, add_clock_argument, clock_from
-from shared.transport.publish import PayloadQueue, declare_control_publisher
-from shared.transport.rtloop import LoopStats, RtLoop, StatsWindow
-from shared.transport.zenoh_cli import add_zenoh_arguments, config_from_args, install_stop_handlers, keys_from_args
+from teleop_lab.shared.codec import DecodeError, DropCounter, encode
+from teleop_lab.shared.scenario import Scenario, ScenarioError, load
+from teleop_lab.shared.scenario_flags import add_override_flags, overrides_from
+from teleop_lab.shared.transport.keys import Keys
+from teleop_lab.shared.transport.lockstep import SiteClock, add_clock_argument, clock_from
+from teleop_lab.shared.transport.publish import PayloadQueue, declare_control_publisher
+from teleop_lab.shared.transport.rtloop import LoopStats, RtLoop, StatsWindow
+from teleop_lab.shared.transport.zenoh_cli import (
+    add_zenoh_arguments,
+    config_from_args,
+    install_stop_handlers,
+    keys_from_args,
+)
 
 log = logging.getLogger("teleop")
 

@@ -19,7 +19,7 @@ import threading
 
 import zenoh
 
-from shared.transport.keys import Keys
+from teleop_lab.shared.transport.keys import Keys
 
 
 def add_zenoh_arguments(

@@ -23,7 +23,7 @@ from pathlib import Path
 import msgspec
 import zenoh
 
-from shared.transport.publish import declare_control_publisher
+from teleop_lab.shared.transport.publish import declare_control_publisher
 from tests.harness.router import peer_config
 
 

@@ -13,10 +13,10 @@ from pathlib import Path
 import msgspec
 import numpy as np
 
-from shared.factory import CONTROLLERS
-from shared.loop import build
-from shared.messages import MasterState, SlaveState, SlaveTruth
-from shared.scenario import ScenarioError, builtin_names, load
+from teleop_lab.shared.factory import CONTROLLERS
+from teleop_lab.shared.loop import build
+from teleop_lab.shared.messages import MasterState, SlaveState, SlaveTruth
+from teleop_lab.shared.scenario import ScenarioError, builtin_names, load
 
 PATH = Path(__file__).resolve().parents[1] / "data" / "golden.npz"
 DURATION = 0.4  # s: long enough for the slave to leave its start-up hold and every law to act

@@ -14,11 +14,11 @@ from pathlib import Path
 
 import zenoh
 
-from shared.codec import encode
-from shared.loop import build
-from shared.scenario import Scenario, load
-from shared.transport.keys import Keys
-from shared.transport.lockstep import SeqStream
+from teleop_lab.shared.codec import encode
+from teleop_lab.shared.loop import build
+from teleop_lab.shared.scenario import Scenario, load
+from teleop_lab.shared.transport.keys import Keys
+from teleop_lab.shared.transport.lockstep import SeqStream
 from tests.harness import procs
 
 

@@ -9,7 +9,7 @@ from collections.abc import Callable
 
 import zenoh
 
-from shared.transport.zenoh_cli import add_zenoh_arguments, config_from_args
+from teleop_lab.shared.transport.zenoh_cli import add_zenoh_arguments, config_from_args
 
 
 def free_port() -> int:

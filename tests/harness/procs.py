@@ -15,7 +15,7 @@ def start(log_dir: Path, name: str, *args: str, command: str | None = None,
           env: dict[str, str] | None = None) -> subprocess.Popen:
     """``teleop <command or name> args...``, its output appended to ``log_dir/<name>.log``."""
     with open(log_dir / f"{name}.log", "ab") as log:
-        return subprocess.Popen([sys.executable, "-m", "shared.cli", command or name, *args], cwd=ROOT,
+        return subprocess.Popen([sys.executable, "-m", "teleop_lab.shared.cli", command or name, *args], cwd=ROOT,
                                 stdout=log, stderr=log, start_new_session=True,
                                 env=None if env is None else {**os.environ, **env})
 

@@ -10,9 +10,9 @@ from dataclasses import dataclass
 import numpy as np
 import zenoh
 
-from shared.codec import encode
-from shared.messages import MasterState
-from shared.transport.publish import declare_control_publisher
+from teleop_lab.shared.codec import encode
+from teleop_lab.shared.messages import MasterState
+from teleop_lab.shared.transport.publish import declare_control_publisher
 from tests.harness.net import wait_for
 
 

@@ -18,11 +18,11 @@ import msgspec
 import numpy as np
 import pytest
 
-from shared.codec import encode
-from shared.loop import build
-from shared.messages import MasterState, SlaveState
-from shared.scenario import load
-from shared.transport.keys import Keys
+from teleop_lab.shared.codec import encode
+from teleop_lab.shared.loop import build
+from teleop_lab.shared.messages import MasterState, SlaveState
+from teleop_lab.shared.scenario import load
+from teleop_lab.shared.transport.keys import Keys
 
 K = Keys("teleop")
 DELAY = 0.25

@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from shared.codec import slave_state_decoder
-from shared.transport import live_metrics as live
-from shared.transport.keys import Keys
-from shared.transport.lockstep import SeqStream
+from teleop_lab.shared.codec import slave_state_decoder
+from teleop_lab.shared.transport import live_metrics as live
+from teleop_lab.shared.transport.keys import Keys
+from teleop_lab.shared.transport.lockstep import SeqStream
 from tests.harness import procs
 from tests.harness.net import free_port, wait_for
 from tests.harness.router import open_session

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from shared.transport.keys import Keys
+from teleop_lab.shared.transport.keys import Keys
 from tests.harness.net import free_port, zconf
 from tests.harness.procs import ROOT
 
@@ -141,7 +141,7 @@ class WebStack:
 
     def _start(self, name: str, *args: str) -> None:
         log = (self.tmp / f"{name}.log").open("w")
-        p = subprocess.Popen([sys.executable, "-m", "shared.cli", name, *args], cwd=ROOT, stdout=log,
+        p = subprocess.Popen([sys.executable, "-m", "teleop_lab.shared.cli", name, *args], cwd=ROOT, stdout=log,
                              stderr=subprocess.STDOUT, preexec_fn=_die_with_parent)
         self.procs.append((name, p))
 
