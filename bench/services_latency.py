@@ -34,7 +34,7 @@ from teleop_lab.shared.codec import peek_header  # noqa: E402
 from teleop_lab.shared.transport.keys import Keys  # noqa: E402
 
 K = Keys("bench")
-AIMS: dict[str, float] = {}  # the measured values the issue sets aims for
+AIMS: dict[str, float] = {}  # the measured values the table holds against its aims (checks below)
 RAW_PUB = """
 import sys, time, zenoh, msgspec
 conf = zenoh.Config()
@@ -47,7 +47,7 @@ with zenoh.open(conf) as s:
     time.sleep(1.0)
     for seq in range(int(sys.argv[2])):
         pub.put(msgspec.msgpack.encode([1, seq, time.time(), pad]))
-        time.sleep(0.001)  # sleep, never spin: a spinning thread delays Zenoh's callbacks (STACK.md)
+        time.sleep(0.001)  # sleep, never spin: a spinning thread delays Zenoh's callbacks (shared/transport/rtloop.py)
 """
 
 

@@ -4,7 +4,7 @@
 
 from the hybrid matrix ``h11 = M̄_m s + C̄_m + K̄_m/s``, ``h12 = −k_f e^{−sT}``,
 ``h21 = k_p e^{−sT}``, ``h22 = s / (M̄_s s² + C̄_s s + K̄_s)``. Two facts the paper does not say
-(CONTROL.md): for any ``T > 0`` the first term swings to ``−2 k_p k_f`` while the second falls to 0,
+(docs/paper-reading.md): for any ``T > 0`` the first term swings to ``−2 k_p k_f`` while the second falls to 0,
 so the inequality fails at high enough frequency; it can only be certified on ``[0, ω_max]``.
 And near ``ω = 0`` it needs ``T² ≤ C̄_m C̄_s / (k_p k_f K̄_s²)``.
 

@@ -1,6 +1,6 @@
 """The communication channel: a delay line with constant delay ``T``, optional jitter and loss.
 
-Only the channel knows ``T`` (CONTROL.md: "unknown to both controllers"). The same class is the
+Only the channel knows ``T``: it is unknown to both controllers (the paper's premise). The same class is the
 in-process channel of ``teleop experiment`` (``t`` is simulated time) and the hold queue of the
 ``netem`` proxy (``t`` is the proxy's monotonic clock), so the two can never disagree on what a
 delay means.

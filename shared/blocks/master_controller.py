@@ -6,7 +6,7 @@
 where ``h_m = C_m q̇_m + g_m`` plus the rig's viscous damping ``D q̇`` (Table 1's ``c_m``), so that
 the closed loop is exactly eq. 5: ``M̄_m q̈_m + C̄_m q̇_m + K̄_m q_m = J^T (f_h − K_f f_e^d)``.
 The print has ``−C_m q̇_m`` inside the braces; it is the desired damping ``−C̄_m q̇_m``
-(CONTROL.md).
+(docs/paper-reading.md).
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@ González et al. 2016 (eqs. 41, 42, 45; Floquet & Barbot 2007, the paper's ref. 
 finite-difference + low-pass baseline.
 
 Per joint, from the measured position ``y`` alone, three cascaded super-twisting stages
-(CONTROL.md, "Super-twisting step-by-step observer")::
+(docs/paper-reading.md, eq. 40–45)::
 
     e1 = y  - x̂1    x̂1' = x̃2 + λ1 |e1|^½ sign(e1)          x̃2' = α1 sign(e1)
     e2 = x̃2 - x̂2    x̂2' = E1 [x̃3 + λ2 |e2|^½ sign(e2)]      x̃3' = E1 α2 sign(e2)
@@ -17,7 +17,7 @@ stage's ``x̂_j`` equation.
 Every stage is the super-twisting differentiator ``x̂' = x̃ + λ⌈e⌋^½, x̃' = α sign(e)`` fed with the
 previous stage's ``x̃``. The three stages of all ``n`` joints are one vectorised update over
 ``(3, n)`` arrays: stage ``j`` reads the previous stage's ``x̃`` as it was at the start of the step.
-For ``"explicit"`` this *is* forward Euler of eq. 45 as a whole (the paper's scheme). For
+For ``"explicit"`` this *is* forward Euler of eq. 45 as a whole (the paper does not say how it discretised). For
 ``"implicit"`` it is an IMEX split: each stage's set-valued sign is solved implicitly, in closed
 form, in the manner of Brogliato, Polyakov & Efimov ("The implicit discretization of the
 supertwisting sliding-mode control algorithm", IEEE TAC 65(8), 2020) and Acary & Brogliato (Syst.
@@ -73,13 +73,13 @@ def _check_positive(name: str, values: tuple[float, ...], size: int) -> None:
 
 @dataclass(frozen=True)
 class SuperTwistingParams:
-    """Gains of the observer (defaults: the paper's Table 1).
+    """Gains of the observer (defaults: the paper's, Section 4.1).
 
     Attributes:
         lam: λ1..λ3, the ``|e|^½`` injection gains of the three stages.
         alpha: α1..α3, the integrated ``sign(e)`` gains.
         eps: ε1, ε2 of the gates of eq. 42 (rad, rad/s).
-        discretization: ``"explicit"`` (forward Euler, the paper's) or ``"implicit"`` (closed-form
+        discretization: ``"explicit"`` (forward Euler) or ``"implicit"`` (closed-form
             implicit Euler of each stage, no numerical chattering).
         output: report ``x̃2, x̃3`` (``"tilde"``) or ``x̂2, x̂3`` (``"hat"``) as ``dq, ddq``.
     """
@@ -178,7 +178,7 @@ def _st_kernel(xh: np.ndarray, xt: np.ndarray, y: np.ndarray, h: float, lam: np.
                 sgn = w / mx
                 dxh[j] = h * xt[j, i] + (hl * math.sqrt(mx + hl * hl / 4.0 - c) + c - hl * hl / 2.0) * sgn
             else:
-                # Forward Euler of eq. 45, the paper's scheme.
+                # Forward Euler of eq. 45.
                 d = u - xh[j, i]
                 sgn = 1.0 if d > 0.0 else (-1.0 if d < 0.0 else 0.0)
                 err[j] = abs(d)

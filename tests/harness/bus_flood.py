@@ -39,7 +39,7 @@ def main(argv: list[str]) -> int:
         t0, nxt = time.time(), time.monotonic()
         end, i = nxt + float(seconds), 0
         while time.monotonic() < end:
-            for _ in range(burst):  # a burst, then sleep to the schedule (never spin: STACK.md)
+            for _ in range(burst):  # a burst, then sleep to the schedule (never spin: see rtloop.py)
                 j = i % len(keys)
                 pubs[j].put(payloads[rng.randrange(len(payloads))])
                 sent[j] += 1

@@ -70,7 +70,7 @@ class ScriptedMaster:
             self.pub.put(self.message(self.seq, self.q, self.t_offset))
             self.sent += 1
             nxt += self.period
-            # Sleep, never spin (STACK.md: a spinning thread delays every Zenoh callback of the process).
+            # Sleep, never spin: a spinning thread delays every Zenoh callback of the process (rtloop.py).
             self._stop.wait(max(0.0, nxt - time.monotonic()))
             if time.monotonic() - nxt > 0.5:
                 nxt = time.monotonic()  # stalled (loaded machine): re-anchor rather than burst
