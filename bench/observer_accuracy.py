@@ -5,16 +5,21 @@ counts/rev (``round(q/Δ)·Δ``, ``Δ = 2π/2^bits``), optionally with Gaussian 
 quantiser. Each estimator starts from its ``initial_state(y0)`` (at rest: a wrong initial state),
 runs 10 s, and is scored by the RMSE of velocity and acceleration over t ∈ [2 s, 10 s].
 
+Closed loop: built-in scenarios run by ``teleop experiment``'s own ``run`` with the observer of
+each form in the loop, 10 s each; the velocity error is against the simulator's truth, and the
+finite-difference baseline is the one every slave computes alongside, on the same trajectory.
+
 Run ``python bench/observer_accuracy.py``; it prints a markdown report and writes it to
-``docs/observer.md``.
+``docs/observer.md``. Every sentence of its last section is made from a number of this run and the
+criterion written next to it.
 """
 
 from __future__ import annotations
 
 import math
+import os
 import platform
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +33,7 @@ from teleop_lab.shared.blocks.observer import (  # noqa: E402
     FiniteDifferenceParams,
     SuperTwistingObserver,
     SuperTwistingParams,
+    levant_gains,
 )
 
 TS = 1e-3
@@ -41,12 +47,6 @@ CASES = [
     (17, 0.9, 0.5, 1e-4),
     (17, 0.5, 2.0, 1e-4),
 ]
-VARIANTS = [("explicit", "tilde"), ("explicit", "hat"), ("implicit", "tilde"), ("implicit", "hat")]
-
-
-def envelope_lipschitz() -> tuple[float, float, float]:
-    """Bounds of |q̈|, |q⃛|, |q⁽⁴⁾| over the motions of CASES: ``max A ω^k``, k = 2, 3, 4."""
-    return tuple(max(a * (2 * math.pi * f) ** k for _, a, f, _ in CASES) for k in (2, 3, 4))  # type: ignore[return-value]
 
 
 def signal(amp: float, freq: float, bits: int, noise: float, seed: int = 0):
@@ -59,14 +59,6 @@ def signal(amp: float, freq: float, bits: int, noise: float, seed: int = 0):
     return t, v, a, np.round(y / delta) * delta
 
 
-def all_cases():
-    """CASES side by side, one per joint: the estimators are vectorised over joints."""
-    sigs = [signal(amp, freq, bits, noise, seed=i) for i, (bits, amp, freq, noise) in enumerate(CASES)]
-    t = sigs[0][0]
-    v, a, y = (np.stack([s[k] for s in sigs], axis=1) for k in (1, 2, 3))
-    return t, v, a, y
-
-
 def run(est: Estimator, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Velocity and acceleration estimates along ``y`` (steps × n), from ``initial_state(y[0])``."""
     dq, ddq = np.zeros_like(y), np.zeros_like(y)
@@ -75,45 +67,6 @@ def run(est: Estimator, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         x, e = est.step(x, y[k])
         dq[k], ddq[k] = e.dq, e.ddq
     return dq, ddq
-
-
-def time_steps(makers: dict, repeats: int = 9, steps: int = 2000) -> dict[str, tuple[float, float, float]]:
-    """Wall time of one ``step`` at n = 2 along a moving trajectory, gates on.
-
-    The estimators, and a reference loop of one ``a + b`` on two-element arrays, take turns within
-    each repeat, so a load burst on this (shared) machine hits all alike.
-
-    Returns:
-        Per estimator: median µs, fastest µs, and the median of (step time / ``a + b`` loop time)
-        over the repeats: the step's cost in tiny numpy operations, which travels between machines.
-    """
-    _, _, _, y1 = signal(0.9, 0.5, 17, 0.0)
-    _, _, _, y2 = signal(0.5, 0.5, 17, 0.0)
-    ys = np.stack((y1, np.roll(y2, 500)), axis=1)
-    seq = list(ys[2000 : 2000 + steps])
-    warm = {}
-    for name, make in makers.items():
-        est = make(2)
-        x = est.initial_state(ys[0])
-        for k in range(1, 2000):  # warm up to the loop's steady state
-            x, _ = est.step(x, ys[k])
-        warm[name] = (est, x)
-    a, b = np.ones(2), np.ones(2)
-    times: dict[str, list[float]] = {name: [] for name in makers}
-    ratios: dict[str, list[float]] = {name: [] for name in makers}
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        for _y in seq:
-            a + b  # noqa: B018
-        ref = time.perf_counter() - t0
-        for name, (est, x) in warm.items():
-            t0 = time.perf_counter()
-            for y in seq:
-                x, _ = est.step(x, y)
-            dt = time.perf_counter() - t0
-            times[name].append(dt / steps * 1e6)
-            ratios[name].append(dt / ref)
-    return {n: (float(np.median(times[n])), min(times[n]), float(np.median(ratios[n]))) for n in makers}
 
 
 def machine() -> str:
@@ -128,144 +81,218 @@ def machine() -> str:
     return f"`{platform.node()}`, {cpu}, Python {platform.python_version()}, numpy {np.__version__}"
 
 
-def accuracy_table(gains: dict) -> tuple[list[str], dict]:
-    """One markdown table of RMSEs (velocity / acceleration) for one gain set."""
-    t, v, a, y = all_cases()
-    m, n = t >= SKIP, len(CASES)
-    ests = {
-        (d, o): SuperTwistingObserver(SuperTwistingParams(discretization=d, output=o, **gains), n, TS)
-        for d, o in VARIANTS
-    }
-    ests[("fd", "")] = FiniteDifferenceEstimator(FiniteDifferenceParams(), n, TS)
-    res, lagged = {}, {}
-    for key, est in ests.items():
-        dq, ddq = run(est, y)
-        ev, ea = np.sqrt(np.mean((dq - v)[m] ** 2, 0)), np.sqrt(np.mean((ddq - a)[m] ** 2, 0))
-        res[key] = list(zip(ev, ea, strict=True))
-        # the exact sequential cascade's x̃3 is this one's, one sample earlier
-        lagged[key] = np.sqrt(np.mean((ddq[1:] - a[:-1])[m[1:]] ** 2, 0))
-    head = "| encoder | A, f | noise | " + " | ".join(f"{d} {o}" for d, o in VARIANTS) + " | FD + 20 Hz LPF |"
-    lines = [head, "|" + "---|" * (4 + len(VARIANTS))]
+FORMS: dict[str, dict] = {
+    # name -> SuperTwistingParams fields (open loop) / scenario observer overrides (closed loop)
+    "explicit, paper gains": {"discretization": "explicit", "paper": True},
+    "implicit, paper gains": {"discretization": "implicit", "paper": True},
+    "implicit, rule gains": {"discretization": "implicit"},
+    "implicit-cell, rule gains (default)": {"discretization": "implicit-cell"},
+}
+MAIN = list(FORMS)  # the forms of the tables; the bound sweep adds more below
+PAPER_GAINS = {"lam": (30.0, 75.0, 130.0), "alpha": (250.0, 150.0, 200.0)}  # Table 1 (1-DOF case)
+CLOSED = ["paper-1dof", "paper-2dof-sine", "paper-2dof-random", "coarse-2dof-random", "coarse-1dof-small"]
+CLOSED_S = 10.0
+
+
+def floor(bits: int) -> float:
+    """RMS of the raw backward difference's error from quantisation alone: ``Δ / (Ts √6)``."""
+    return 2 * math.pi / 2**bits / TS / math.sqrt(6)
+
+
+def equal_raw(dq: np.ndarray, y: np.ndarray, sel: np.ndarray) -> float:
+    """Share of the samples in ``sel`` where the encoder moved and ``dq`` is its raw backward difference."""
+    bd = np.vstack([np.zeros((1, y.shape[1])), np.diff(y, axis=0)]) / TS
+    moving = sel[:, None] & (bd != 0)
+    return float(np.mean(np.abs(dq - bd)[moving] < 1e-9)) if moving.any() else float("nan")
+
+
+def make_form(form: dict, n: int, cell: float) -> SuperTwistingObserver:
+    from teleop_lab.shared.scenario import ObserverConfig
+
+    gains = PAPER_GAINS if form.get("paper") else dict(zip(("lam", "alpha"), levant_gains(ObserverConfig().bounds),
+                                                              strict=True))
+    return SuperTwistingObserver(SuperTwistingParams(discretization=form["discretization"], cell=cell, **gains), n, TS)
+
+
+def open_loop() -> list[dict]:
+    rows = []
     for i, (bits, amp, freq, noise) in enumerate(CASES):
-        cells = [res[key][i] for key in ests]
-        best_v, best_a = min(c[0] for c in cells), min(c[1] for c in cells)
-        txt = [
-            (f"**{ev:.3f}**" if ev == best_v else f"{ev:.3f}")
-            + " / "
-            + (f"**{ea:.2f}**" if ea == best_a else f"{ea:.2f}")
-            for ev, ea in cells
-        ]
-        nz = f"{noise * 1e3:g} mrad" if noise else "–"
-        lines.append(f"| {bits}-bit | {amp} rad, {freq} Hz | {nz} | " + " | ".join(txt) + " |")
-    return lines, {"rmse": res, "lagged": lagged}
+        t, v, a, y = signal(amp, freq, bits, noise, seed=i)
+        v, y = v[:, None], y[:, None]
+        sel = t >= SKIP
+        cell = math.pi / 2**bits
+        row = {"case": (bits, amp, freq, noise), "floor": floor(bits), "forms": {}}
+        for name, form in FORMS.items():
+            dq, _ = run(make_form(form, 1, cell), y)
+            row["forms"][name] = (float(np.sqrt(np.mean((dq - v)[sel] ** 2))), equal_raw(dq, y, sel))
+        dq, _ = run(FiniteDifferenceEstimator(FiniteDifferenceParams(), 1, TS), y)
+        row["forms"]["FD + 20 Hz LPF"] = (float(np.sqrt(np.mean((dq - v)[sel] ** 2))), equal_raw(dq, y, sel))
+        rows.append(row)
+    return rows
+
+
+def closed_case(args: tuple[str, str]) -> dict:
+    from teleop_lab.shared.experiment import SimulationError
+    from teleop_lab.shared.experiment import run as run_experiment
+    from teleop_lab.shared.scenario import load
+
+    name, form_name = args
+    form = FORMS[form_name]
+    over: dict[str, object] = {"duration": CLOSED_S, "observer.discretization": form["discretization"]}
+    if form.get("paper"):
+        over |= {"observer.lam": list(PAPER_GAINS["lam"]), "observer.alpha": list(PAPER_GAINS["alpha"])}
+    if "bounds" in form:
+        over["observer.bounds"] = list(form["bounds"])
+    sc = load(name, over)
+    try:
+        r = run_experiment(scenario=sc)
+    except SimulationError as exc:
+        return {"name": name, "form": form_name, "error": str(exc)}
+    s = r.series
+    sel = s["t"] >= SKIP
+    bits = round(math.log2(sc.encoder.counts_per_rev))
+    return {"name": name, "form": form_name, "bits": bits, "floor": floor(bits),
+            "nrmse": float(r.metrics["tracking_nrmse"]),
+            "vel": float(np.sqrt(np.mean((s["dq_hat"] - s["dq_s"])[sel] ** 2))),
+            "fd": float(np.sqrt(np.mean((s["dq_fd"] - s["dq_s"])[sel] ** 2))),
+            "equal_raw": equal_raw(s["dq_hat"], s["q_s_meas"], sel)}
+
+
+SWEEP_L1 = (20.0, 30.0, 40.0, 60.0)  # |q̈| bounds tried for the default form
+SWEEP_ON = tuple(CLOSED)
+
+
+def sweep_form(L1: float) -> str:
+    name = f"implicit-cell, L1 = {L1:g}"
+    FORMS.setdefault(name, {"discretization": "implicit-cell", "bounds": (L1, 1000.0, 10000.0), "sweep": True})
+    return name
+
+
+for _L1 in SWEEP_L1:  # at import: the spawned workers look the forms up by name
+    sweep_form(_L1)
+
+
+def closed_loop() -> list[dict]:
+    import multiprocessing as mp
+
+    from tqdm import tqdm
+
+    jobs = [(n, f) for n in CLOSED for f in list(FORMS) if not FORMS[f].get("sweep")]
+    jobs += [(n, sweep_form(L1)) for n in SWEEP_ON for L1 in SWEEP_L1]
+    with mp.get_context("spawn").Pool(min(2, os.cpu_count() or 1)) as pool:
+        return list(tqdm(pool.imap(closed_case, jobs), total=len(jobs), desc="closed loop", unit="run",
+                         file=sys.stderr))
 
 
 def main() -> None:
-    lip = envelope_lipschitz()
-    levant = SuperTwistingParams.levant(lip)
-    paper = SuperTwistingParams()
-    gain_sets = [
-        ("paper", "Paper gains (Table 1): λ = 30, 75, 130; α = 250, 150, 200; ε = 0.01, 0.05", {}),
-        (
-            "levant",
-            "Levant's rule λ = 1.5√L, α = 1.1 L on the motion envelope, "
-            f"L = {lip[0]:.0f}, {lip[1]:.0f}, {lip[2]:.0f}: λ = "
-            + ", ".join(f"{v:.1f}" for v in levant.lam)
-            + "; α = "
-            + ", ".join(f"{v:.0f}" for v in levant.alpha)
-            + "; ε = 0.01, 0.05",
-            {"lam": levant.lam, "alpha": levant.alpha},
-        ),
-    ]
+    from teleop_lab.shared.scenario import ObserverConfig
+
+
+    bounds = ObserverConfig().bounds
+    lam, alpha = levant_gains(bounds)
+    ol, cl = open_loop(), closed_loop()
+    forms = [*MAIN, "FD + 20 Hz LPF"]
     out = [
-        "# Slave observer: accuracy and cost",
+        "# Slave observer: accuracy",
         "",
         "Generated by `bench/observer_accuracy.py` on " + machine() + ".",
         "",
-        f"Open loop, `q = A sin(2πft)`, `Ts = {TS * 1e3:g} ms`, encoder `round(q/Δ)·Δ` with "
-        "`Δ = 2π/2^bits` (Gaussian noise, when given, added before the quantiser). Every estimator "
-        f"starts at rest at `y0` and runs {DURATION:g} s; cells are RMSE over t ≥ {SKIP:g} s of "
-        "velocity (rad/s) / acceleration (rad/s²), best of each row in bold. `tilde` reports "
-        "`x̃2, x̃3`, `hat` reports `x̂2, x̂3`. The envelope `L` bounds |q̈|, |q⃛|, |q⁽⁴⁾| of all "
-        "the motions below (`max A ω^k`, k = 2, 3, 4).",
+        "Forms: the super-twisting step-by-step observer (eq. 41–45) discretised `explicit` (forward Euler), "
+        "`implicit` (each stage's set-valued sign solved in closed form) and `implicit-cell` (implicit, the "
+        "first stage taking the encoder reading as its quantisation cell `[y − Δ/2, y + Δ/2]`), and the "
+        "finite-difference baseline (backward difference + 20 Hz first-order low-pass). *Paper gains*: "
+        "Table 1's λ = 30, 75, 130, α = 250, 150, 200. *Rule gains* (the default): Levant's rule "
+        "λ = 1.5 √L, α = 1.1 L on the default bounds `observer.bounds` = "
+        f"{', '.join(f'{b:g}' for b in bounds)} (|q̈| rad/s², |q⃛| rad/s³, |q⁽⁴⁾| rad/s⁴): "
+        f"λ = {', '.join(f'{x:.1f}' for x in lam)}, α = {', '.join(f'{x:g}' for x in alpha)} "
+        "(the |q̈| bound from the sweep at the end). *Floor*: `Δ / (Ts √6)`, the RMS "
+        "error of the raw backward difference from quantisation alone. *= raw*: the share of samples, among "
+        "those where the encoder moved, in which the velocity estimate equals the raw backward difference "
+        "`(y_k − y_{k−1}) / Ts` to 1e-9.",
         "",
+        f"## Open loop: `q = A sin(2πft)`, {DURATION:g} s, RMSE over t ≥ {SKIP:g} s",
+        "",
+        "Velocity RMSE (rad/s) / = raw.",
+        "",
+        "| encoder | A, f | noise | floor | " + " | ".join(forms) + " |",
+        "|" + "---|" * (4 + len(forms)),
     ]
-    results = {}
-    for key, title, gains in gain_sets:
-        lines, results[key] = accuracy_table(gains)
-        out += ["## " + title, "", *lines, ""]
-
-    makers = {
-        f"super-twisting {d} {o}": (
-            lambda n, d=d, o=o: SuperTwistingObserver(SuperTwistingParams(discretization=d, output=o), n, TS)
-        )
-        for d, o in VARIANTS
-    }
-    makers["finite difference + LPF"] = lambda n: FiniteDifferenceEstimator(FiniteDifferenceParams(), n, TS)
-    us = time_steps(makers)
-    out += [
-        "## Cost per step, n = 2",
-        "",
-        "9 runs of 2000 steps along a moving trajectory (17-bit, 0.5 Hz, after a 2 s warm-up), "
-        "taking turns with a reference loop of one `a + b` on two-element arrays. This machine is "
-        "shared and its load varies between runs (1.5–2× on the µs); the last column, the step's "
-        "cost in such `a + b`, is steadier and travels better to another machine.",
-        "",
-        "| estimator | µs / step, median | fastest run | in `a + b` |",
-        "|---|---|---|---|",
-    ]
-    out += [f"| {name} | {med:.1f} | {best:.1f} | {ratio:.0f} |" for name, (med, best, ratio) in us.items()]
-    out += ["", "## What it shows", "", *notes(results, paper, levant), ""]
+    for row in ol:
+        bits, amp, freq, noise = row["case"]
+        cells = [f"{row['forms'][f][0]:.4f} / {row['forms'][f][1]:.0%}" for f in forms]
+        nz = f"{noise * 1e3:g} mrad" if noise else "–"
+        out.append(f"| {bits}-bit | {amp} rad, {freq} Hz | {nz} | {row['floor']:.4f} | " + " | ".join(cells) + " |")
+    out += ["", f"## Closed loop: the scenario with each form in the slave, {CLOSED_S:g} s, from t = {SKIP:g} s", "",
+            "Tracking NRMSE / velocity RMSE (rad/s, joints pooled) / = raw; *FD* is the baseline computed "
+            "alongside in the default form's run.", "",
+            "| scenario | floor | " + " | ".join(MAIN) + " | FD (default's run) |", "|" + "---|" * (3 + len(MAIN))]
+    by = {(r["name"], r["form"]): r for r in cl}
+    default = "implicit-cell, rule gains (default)"
+    for name in CLOSED:
+        cells = []
+        for f in MAIN:
+            r = by[(name, f)]
+            cells.append(f"diverged ({r['error']})" if "error" in r else
+                         f"{r['nrmse']:.4f} / {r['vel']:.4f} / {r['equal_raw']:.0%}")
+        d = by[(name, default)]
+        fl = d.get("floor", float("nan"))
+        out.append(f"| {name} | {fl:.4f} | " + " | ".join(cells) + f" | {d.get('fd', float('nan')):.4f} |")
+    sweep = [f"implicit-cell, L1 = {L1:g}" for L1 in SWEEP_L1]
+    out += ["", "## The |q̈| bound of the default gains", "",
+            "`implicit-cell` with L1 = |q̈| bound (L2, L3 = 1000, 10000): tracking NRMSE / "
+            "velocity RMSE / = raw.", "", "| L1 | " + " | ".join(SWEEP_ON) + " |", "|" + "---|" * (1 + len(SWEEP_ON))]
+    for L1, f in zip(SWEEP_L1, sweep, strict=True):
+        rs = [by[(n, f)] for n in SWEEP_ON]
+        cells = ["diverged" if "error" in r else f"{r['nrmse']:.4f} / {r['vel']:.4f} / {r['equal_raw']:.0%}"
+                 for r in rs]
+        out.append(f"| {L1:g} | " + " | ".join(cells) + " |")
+    score = {L1: float(np.mean([by[(n, f)].get("vel", math.inf) / by[(n, f)].get("floor", 1.0) for n in SWEEP_ON]))
+             for L1, f in zip(SWEEP_L1, sweep, strict=True)}
+    best = min(score, key=score.get)
+    chosen = ObserverConfig().bounds[0]
+    out += ["", f"Criterion: the lowest mean over these scenarios of velocity RMSE / floor: L1 = {best:g} "
+            f"({score[best]:.3f}); the default is {chosen:g}"
+            + (" (the same)." if best == chosen else f" ({score[chosen]:.3f}): not the best of this run.")]
+    out += ["", "## What it shows", "", *notes(ol, by, default), ""]
     text = "\n".join(out)
     print(text)
     (ROOT / "docs").mkdir(exist_ok=True)
     (ROOT / "docs" / "observer.md").write_text(text)
 
 
-def notes(results: dict, paper: SuperTwistingParams, levant: SuperTwistingParams) -> list[str]:
-    """The prose, with its numbers taken from this run."""
-    p, lv = results["paper"]["rmse"], results["levant"]["rmse"]
-    et, eh, it, ih, fd = (
-        ("explicit", "tilde"),
-        ("explicit", "hat"),
-        ("implicit", "tilde"),
-        ("implicit", "hat"),
-        ("fd", ""),
-    )
-    slow17, fast17, slow12, fast12, noisy = 0, 1, 2, 3, 4
-    lag = results["levant"]["lagged"][it][fast17]
-    a_rms = 0.5 * (2 * math.pi * 2.0) ** 2 / math.sqrt(2)
-    return [
-        f"- **Explicit Euler chatters numerically.** `x̃2` moves by exactly `±α1·Ts` every sample "
-        f"({paper.alpha[0] * TS:g} rad/s with the paper's `α1`), so its velocity RMSE is "
-        f"{p[et][slow17][0]:.2f}–{p[et][slow12][0]:.2f} rad/s whatever the encoder; `x̂2`, integrated, is "
-        f"smoother on slow motion ({p[eh][slow17][0]:.3f}). The chattering also keeps `|e2|` above `ε2` "
-        "much of the time, so the gates of eq. 42 flicker.",
-        f"- **The implicit discretisation removes it.** On the 17-bit encoder implicit `x̃2` has "
-        f"{p[it][slow17][0]:.3f} / {p[it][fast17][0]:.3f} rad/s (slow / fast) against explicit "
-        f"{p[et][slow17][0]:.3f} / {p[et][fast17][0]:.3f} and FD {p[fd][slow17][0]:.3f} / "
-        f"{p[fd][fast17][0]:.3f}: the 20 Hz low-pass lag costs FD dearly on the 2 Hz motion.",
-        f"- **Coarse quantisation** (12-bit, Δ = 1.5 mrad) costs the differentiator on slow motion: there "
-        f"FD has the best velocity ({p[fd][slow12][0]:.3f} vs implicit {p[it][slow12][0]:.3f}). Levant's "
-        "accuracy `~√(L·Δ)` says why, and why the paper's large `α1` (L ≈ 230 rad/s²) hurts: Levant gains "
-        f"bring implicit to {lv[it][slow12][0]:.3f}. On fast motion the ST still wins "
-        f"({p[it][fast12][0]:.3f} vs FD {p[fd][fast12][0]:.3f}). With 0.1 mrad noise on slow motion, "
-        f"implicit `x̂2` is best ({p[ih][noisy][0]:.3f}), FD next ({p[fd][noisy][0]:.3f}).",
-        f"- **Acceleration with the paper's gains fails on fast motion**: `α2 = {paper.alpha[1]:g}` is below "
-        "the 2 Hz motion's jerk (~990 rad/s³), so stage 2 cannot follow: implicit `x̃3` RMSE "
-        f"{p[it][fast17][1]:.1f} rad/s², no better than `ddq = 0` ({a_rms:.1f}). Levant's rule with the "
-        f"jerk bound fixes it ({lv[it][fast17][1]:.1f} vs FD {lv[fd][fast17][1]:.1f}). On slow motion FD "
-        f"gives the best acceleration ({p[fd][slow17][1]:.2f} vs {p[it][slow17][1]:.2f} rad/s²).",
-        "- Stage `j` reads stage `j-1` as it was at the start of the sample (one vectorised update over "
-        "the stages), which delays `x̃3` by one sample. Scored against `q̈(t - Ts)`, i.e. as the exact "
-        f"sequential cascade would be, the 2 Hz 17-bit implicit `x̃3` with Levant gains has {lag:.1f} "
-        f"instead of {lv[it][fast17][1]:.1f} rad/s².",
-        "- `hat` accelerations (`x̂3`, stage 3) are only as good as gate `E2`: with `ε2 = 0.05` and "
-        "quantised velocity it is often off, which freezes `x̂3` (the large `hat` acceleration errors).",
-        "- Recommendation for the slave controller: `implicit` + `tilde` (the default). Use Levant gains "
-        "from the operator's motion bound (`SuperTwistingParams.levant`) when the acceleration matters "
-        "(`I_e` of eq. 7 needs it); FD + LPF stays a fair choice on a coarse encoder at slow motion.",
-    ]
+def notes(ol: list[dict], by: dict, default: str) -> list[str]:
+    """Each sentence with its number and the criterion that decides it."""
+    lines = []
+    paper_impl = "implicit, paper gains"
+    for name in CLOSED:
+        d, p = by[(name, default)], by[(name, paper_impl)]
+        if "error" in d:
+            lines.append(f"- **{name}**: the default form diverged ({d['error']}).")
+            continue
+        below_floor = d["vel"] < d["floor"]
+        below_fd = d["vel"] < d["fd"]
+        old = "" if "error" in p else (f"; the implicit form with the paper's gains: {p['vel']:.4f} rad/s, "
+                                        f"= raw {p['equal_raw']:.0%}")
+        lines.append(
+            f"- **{name}**: default velocity RMSE {d['vel']:.4f} rad/s, "
+            f"{'below' if below_floor else 'not below'} the floor {d['floor']:.4f} (criterion: RMSE < floor) and "
+            f"{'below' if below_fd else 'not below'} FD + 20 Hz on the same trajectory ({d['fd']:.4f}); "
+            f"= raw in {d['equal_raw']:.0%} of the moving samples (the 5 % this project aims for: "
+            f"{'met' if d['equal_raw'] <= 0.05 else 'not met'}){old}.")
+    for row in ol:
+        bits, amp, freq, noise = row["case"]
+        v, r = row["forms"][default]
+        fd = row["forms"]["FD + 20 Hz LPF"][0]
+        acc = amp * (2 * math.pi * freq) ** 2
+        if v > row["floor"] and v > fd:
+            from teleop_lab.shared.scenario import ObserverConfig
+
+            nz = f", {noise * 1e3:g} mrad noise" if noise else ""
+            lines.append(
+                f"- Open loop, {bits}-bit, {amp} rad at {freq} Hz{nz}: the default form loses (velocity RMSE {v:.3f} "
+                f"against FD {fd:.3f}): the motion's |q̈| reaches {acc:.0f} rad/s², above the bound "
+                f"{ObserverConfig().bounds[0]:g} its gains are made for (criterion: RMSE above both the floor and FD).")
+    return lines
 
 
 if __name__ == "__main__":

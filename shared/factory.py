@@ -9,6 +9,7 @@ web page build the same blocks from the same scenario.
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +25,7 @@ from teleop_lab.shared.blocks.observer import (
     FiniteDifferenceParams,
     SuperTwistingObserver,
     SuperTwistingParams,
+    levant_gains,
 )
 from teleop_lab.shared.blocks.operator import Operator, OperatorParams
 from teleop_lab.shared.blocks.slave_controller import SlaveISMCParams
@@ -98,9 +100,23 @@ def make_estimator(scenario: Scenario, kind: str, n: int) -> Estimator:
     o = scenario.observer
     if kind == "finite-difference":
         return FiniteDifferenceEstimator(FiniteDifferenceParams(o.fd_cutoff_hz), n, scenario.dt)
-    return SuperTwistingObserver(
-        SuperTwistingParams(o.lam, o.alpha, o.eps, o.discretization, o.output), n, scenario.dt
-    )
+    return SuperTwistingObserver(observer_params(scenario), n, scenario.dt)
+
+
+def observer_params(scenario: Scenario) -> SuperTwistingParams:
+    """The super-twisting observer of a scenario: its gains (given, or Levant's rule on its
+    ``bounds``) and, for ``implicit-cell``, the encoder's cell half-width ``Δ/2``."""
+    o = scenario.observer
+    for name in ("lam", "alpha"):
+        if len(getattr(o, name)) not in (0, 3):
+            raise ScenarioError(f"observer.{name}", list(getattr(o, name)), "needs 3 values, or none (Levant's rule)")
+    lam, alpha = levant_gains(o.bounds)
+    cpr = scenario.encoder.counts_per_rev
+    try:
+        return SuperTwistingParams(o.lam or lam, o.alpha or alpha, o.eps, o.discretization, o.output,
+                                   math.pi / cpr if cpr else 0.0)
+    except ValueError as exc:
+        raise ScenarioError("observer", o.discretization, str(exc)) from None
 
 
 

@@ -375,15 +375,35 @@ def llewellyn_facts() -> dict[str, object]:
     return out
 
 
+def provenance() -> str:
+    """The code the results come from: the checkout's commit, marked when its code (not the docs this
+    writes) has uncommitted changes; outside a checkout, the installed package's version."""
+    root = Path(__file__).resolve().parents[1]
+
+    def git(*args: str) -> str:
+        try:
+            return subprocess.run(["git", *args], capture_output=True, text=True, cwd=root, check=False).stdout.strip()
+        except OSError:
+            return ""
+
+    commit = git("rev-parse", "--short", "HEAD")
+    if not commit:
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            return f"teleop-lab {version('teleop-lab')}"
+        except PackageNotFoundError:
+            return "unknown"
+    code = ["shared", "master_app", "slave_app", "netem", "web", "pyproject.toml"]
+    dirty = git("status", "--porcelain", "--untracked-files=no", "--", *code)
+    return f"{commit} with uncommitted changes" if dirty else commit
+
+
 def write_results(runs: dict[tuple[str, str], Result], figs: dict[str, dict[str, object]], path: Path,
                   quick: bool) -> None:
     cm = {k: case_metrics(r) for k, r in runs.items()}
     ll = llewellyn_facts()
-    try:
-        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                                cwd=Path(__file__).parent, check=False).stdout.strip() or "unknown"
-    except OSError:
-        commit = "unknown"
+    commit = provenance()
     L: list[str] = []
     add = L.append
     add("# Reproducing González et al. 2016 in simulation")

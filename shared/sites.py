@@ -189,6 +189,7 @@ class SlaveSite:
         self._ref: MasterState | None = None
         self._last_rx = -math.inf
         self._q_cmd: np.ndarray | None = None  # the rate-limited reference actually tracked
+        self._y_prev = y0  # the last encoder reading: the braking's velocity (below)
         self._resync: tuple[int, float] | None = None  # (seq, first arrival) of a run refused as stale
         self._zero_n = np.zeros(n)
         self._out = SlaveOutput(self._zero_n, self._q_hold, self._zero_n, self._zero_n, self._zero_n)
@@ -312,8 +313,14 @@ class SlaveSite:
             if blend < 1.0:
                 u = blend * u + (1.0 - blend) * self._hold_torque(y, est.dq)
         self._out = out
-        # The safety every law gets: braking above the velocity limit, then the torque limit.
-        u = limit_torque(u, est.dq, self.v_max, self.K_v, self.tau_max)
+        # The safety every law gets: braking above the velocity limit, then the torque limit. The
+        # braking judges the encoder's own backward difference, not the estimator's velocity: an
+        # observer tuned for a motion bound lags a motion beyond it (a jump of the reference at full
+        # torque), and the limit must hold whatever the estimator does; at the limit (20 rad/s)
+        # the difference's quantisation error (Δ / Ts = 0.05 rad/s on 17 bits) does not matter.
+        dq_meas = (y - self._y_prev) / self.scenario.dt
+        self._y_prev = y
+        u = limit_torque(u, dq_meas, self.v_max, self.K_v, self.tau_max)
 
         msg = SlaveState(
             seq=self.seq, t_send=t, q=y, f_e=f_e, hold=self.hold, q_ref=out.q_ref, dq_hat=est.dq,

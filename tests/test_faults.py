@@ -17,7 +17,7 @@ import re
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import msgspec
 import numpy as np
@@ -69,6 +69,19 @@ def _steps(s: Stack) -> int:
     return min(len(s.master_seq), len(s.slave_seq))
 
 
+def _settled(read: Callable[[], tuple[int, int]], quiet: float = 1.0, timeout: float = 60.0) -> tuple[int, int]:
+    """``read()`` once it has not changed for ``quiet`` seconds."""
+    last, since, end = read(), time.monotonic(), time.monotonic() + timeout
+    while time.monotonic() < end:
+        time.sleep(0.1)
+        now = read()
+        if now != last:
+            last, since = now, time.monotonic()
+        elif time.monotonic() - since >= quiet:
+            return now
+    raise AssertionError(f"the steps seen did not settle in {timeout:.0f} s: {last}")
+
+
 class TestKill9Lockstep:
     """Kill -9 of each service in turn, then its restart, on one running lockstep stack.
 
@@ -81,24 +94,37 @@ class TestKill9Lockstep:
     def test_kill9_pauses_or_goes_on_and_the_restart_resumes(self, lockstep_stack: Stack, victim: str) -> None:
         s = lockstep_stack
         assert s.wait_steps(300), "the run is not stepping before the fault"
+        seen = {"master": s.master_seq, "slave": s.slave_seq}
+        conflicts0 = {k: len(v.conflicts) for k, v in seen.items()}
         s.kill(victim)
-        before = _steps(s)
-        time.sleep(2.0)
-        paused = _steps(s) - before
-        # Steps each site had published: a restarted site's first is the one it was waiting on.
-        done = {"master": len(s.master_seq), "slave": len(s.slave_seq)}
+        counts = lambda: (len(s.master_seq), len(s.slave_seq))  # noqa: E731
         if victim in ("master", "slave", "netem"):
+            # What was published before the kill may still be on its way to this session (a loaded
+            # host delivers late): wait until nothing more comes for a second, then nothing may.
+            settled = _settled(counts)
+            before = min(settled)
+            time.sleep(2.0)
+            assert counts() == settled, f"{counts()} after {settled}: steps without the {victim}"
             # At most the step under way when it died completes (the other site's half of it).
-            assert paused <= 1, f"{paused} steps without the {victim}"
+            assert abs(settled[0] - settled[1]) <= 1, f"master and slave steps {settled} without the {victim}"
         elif victim == "web":
-            assert paused > 50, f"the run stopped with the web UI ({paused} steps in 2 s)"
+            before = _steps(s)
+            assert wait_for(lambda: _steps(s) >= before + 100, 60.0), "the run stopped with the web UI"
+        # Steps each site had published: a restarted site's first is the one it was waiting on.
+        done = dict(zip(("master", "slave"), counts(), strict=True))
         log_before = len(s.log_lines("netem"))
         s.restart(victim)
         assert s.wait_steps(600), f"the run did not resume after {victim} came back"
         ms, ss = _decoded(s.master_seq, MasterState), _decoded(s.slave_seq, SlaveState)
         series = live.slave_series([(0.0, p) for p in s.slave_seq.messages()])
         assert np.isfinite(series["u_s"]).all() and peak(series, "u_s") <= TAU_MAX + 1e-9
-        assert not s.master_seq.conflicts and not s.slave_seq.conflicts, "a step was answered twice, differently"
+        # A step answered twice, differently: only the victim's last one, and only when its message
+        # reached this test's session but not the proxy (killed between the two deliveries), which
+        # then hands that step to the restarted site again.
+        new = {k: v.conflicts[conflicts0[k]:] for k, v in seen.items()}
+        allowed = {k: [done[k] - 1] if k == victim else [] for k in seen}
+        assert all(new[k] in ([], allowed[k]) for k in seen), f"steps answered twice, differently: {new}"
+        redone = {k: 1 if new[k] else 0 for k in seen}  # the restarted site's first step was one earlier
         if victim == "router":
             return  # this test's own session lost the router too: what it missed meanwhile is its own gap
         # Every step once, in order, through the kill and the restart.
@@ -118,11 +144,11 @@ class TestKill9Lockstep:
         if victim == "slave":
             # The restarted slave starts from the scenario's initial state at the step it was handed,
             # with that step's inputs (the proxy hands them again): it takes the master's at once.
-            k = done["slave"]
+            k = done["slave"] - redone["slave"]
             assert ss[k].q == SlaveSite(SC).step(0.0).q.tolist() and not ss[k].hold and ss[k].echo_seq == k - D
         if victim == "master":
             # The restarted master starts at rest at the step it was handed, with that step's inputs.
-            k = done["master"]
+            k = done["master"] - redone["master"]
             assert ms[k].q == MasterSite(SC).x.q.tolist() and ms[k].dq == [0.0] * len(ms[k].dq)
             assert ms[k].echo_seq == k - D
 
@@ -310,10 +336,14 @@ class TestScriptedMaster:
         series = s.slave_since(t0)
         win = series["t_send"] <= t1
         took = bool(np.any(np.abs(series["q_ref"][win] - q0) > 2.0))
-        du, dv = peak(series, "u_s", win), peak(series, "dq_s", win)
+        # The true velocity where its message arrived (real time: the truth stream, like the states, is
+        # published DROP, so a starved host may lose a few); judged only if nearly all did.
+        have = win & np.isfinite(series["dq_s"]).all(axis=1)
+        assert have.sum() >= 0.9 * win.sum(), f"truth for {have.sum()} of {win.sum()} slave states"
+        du, dv = peak(series, "u_s", win), peak(series, "dq_s", have)
         print(f"\njump of 2.5 rad: acted on {took}; peak |u| {du:.3f} N m (limit {TAU_MAX}); peak |dq| {dv:.2f} rad/s "
               f"(limit {V_MAX}, bound {V_MARGIN * V_MAX}); peak |q - q0| "
-              f"{float(np.max(np.abs(series['q_s'][win] - q0))):.2f} rad")
+              f"{float(np.max(np.abs(series['q_s'][have] - q0))):.2f} rad")
         assert du <= TAU_MAX + 1e-9, "torque above the limit"
         assert dv <= V_MARGIN * V_MAX, "velocity far above the limit"
 

@@ -326,3 +326,63 @@ def test_bad_other_arguments_name_the_field() -> None:
         SuperTwistingParams.levant((1.0, 0.0, 1.0))
     with pytest.raises(ValueError, match="y0"):
         st(2).initial_state(np.zeros(3))
+
+
+# --- implicit-cell: the encoder reading as its quantisation cell ---------------------------
+
+
+def test_implicit_cell_with_no_cell_is_the_implicit_form_bit_for_bit() -> None:
+    _, q, _, _ = sine(0.9, 0.5, 3.0)
+    y = encoder(q, 17)[:, None]
+    a = run(st(discretization="implicit"), y)
+    b = run(st(discretization="implicit-cell", cell=0.0), y)
+    for x, z in zip(a, b, strict=True):
+        assert np.array_equal(x, z)
+
+
+def test_implicit_cell_corrects_only_a_prediction_outside_the_cell() -> None:
+    cell = 1e-4
+    obs = st(discretization="implicit-cell", cell=cell, eps=OPEN)
+    x = SuperTwistingState(np.array([[0.0], [0.0], [0.0]]), np.array([[0.5], [0.0], [0.0]]))
+    # Prediction x̂ + h x̃ = 5e-4, reading 5.5e-4: inside [y − cell, y + cell]: no correction at all.
+    x1, _ = obs.step(x, np.array([5.5e-4]))
+    assert x1.xhat[0, 0] == pytest.approx(5e-4, abs=1e-15) and x1.xtil[0, 0] == 0.5
+    # Reading 1e-3: the prediction is 4e-4 below the cell's lower edge 6e-4; the step solves the
+    # implicit inclusion on that excess, as the plain implicit form would on a reading of 6e-4.
+    x2, _ = obs.step(x, np.array([1e-3]))
+    ref, _ = st(eps=OPEN).step(x, np.array([1e-3 - cell]))
+    assert np.allclose(x2.xhat, ref.xhat, rtol=0, atol=1e-15) and np.allclose(x2.xtil, ref.xtil, rtol=0, atol=1e-15)
+
+
+def test_cell_must_be_a_finite_half_width() -> None:
+    for bad in (-1e-5, math.nan, math.inf, True):
+        with pytest.raises(ValueError, match="cell"):
+            SuperTwistingParams(cell=bad)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("name", ["paper-1dof", "paper-2dof-sine"])
+def test_default_observer_observes_in_the_closed_loop(name: str) -> None:
+    """The scenario's default observer (implicit-cell, Levant's rule on the stated bounds) against
+    the quantisation floor Δ/(Ts √6) of the raw backward difference, and against copying it: the
+    implicit form with the paper's gains equals the raw difference in every moving sample."""
+    from teleop_lab.shared.experiment import run as run_experiment
+    from teleop_lab.shared.scenario import load
+
+    def velocity(over: dict) -> tuple[float, float, float]:
+        sc = load(name, {"duration": 6.0, **over})
+        s = run_experiment(scenario=sc).series
+        sel = s["t"] >= 2.0
+        bd = np.vstack([np.zeros((1, s["q_s_meas"].shape[1])), np.diff(s["q_s_meas"], axis=0)]) / sc.dt
+        moving = sel[:, None] & (bd != 0)
+        equal = float(np.mean(np.abs(s["dq_hat"] - bd)[moving] < 1e-9))
+        floor = 2 * math.pi / sc.encoder.counts_per_rev / sc.dt / math.sqrt(6)
+        return float(rms(s["dq_hat"][sel] - s["dq_s"][sel], axis=None)), equal, floor
+
+    v, equal, floor = velocity({})
+    v_old, equal_old, _ = velocity({"observer.discretization": "implicit", "observer.lam": [30.0, 75.0, 130.0],
+                                    "observer.alpha": [250.0, 150.0, 200.0]})
+    print(f"\n{name}: default {v:.4f} rad/s, = raw {equal:.0%}; implicit with the paper's gains {v_old:.4f}, "
+          f"= raw {equal_old:.0%}; floor {floor:.4f}")
+    assert equal_old > 0.99  # the finding the default answers: the old default copied the difference
+    assert v < 0.8 * floor  # measured 0.61 (1-DOF) and 0.39 (2-DOF) of the floor
+    assert equal < 0.5  # measured 22-25 %: the exact-sliding steps at cell edges (docs/observer.md)

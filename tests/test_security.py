@@ -79,7 +79,9 @@ class SecuredStack(Stack):
         from teleop_lab.shared.transport import live_metrics as live
 
         self.slave_stream, self.stats = live.StreamRecorder(), live.StatsRecorder()
+        self.truth_stream = live.StreamRecorder()
         self._subs = [self.session.declare_subscriber(K.slave_state, self.slave_stream),
+                      self.session.declare_subscriber(K.slave_truth, self.truth_stream),
                       self.session.declare_subscriber(K.all_stats, self.stats)]
         ep = ["-e", self.endpoint]
         self.start("netem", "-c", str(DEPLOY / "netem.json5"), *ep, "--delay", "0.25")

@@ -208,7 +208,9 @@ def test_latest_value_and_queue() -> None:
     with zenoh.open(zconf("-l", ep)) as a, zenoh.open(zconf("-e", ep, "-l", "tcp/127.0.0.1:0")) as b:
         latest = LatestValue(b, "t/x")
         queue = PayloadQueue(b, "t/x", clock=time.time)
-        pub = declare_control_publisher(a, "t/x")
+        # BLOCK: this checks what the two receivers keep, not the DROP policy of the control streams
+        # (which may drop part of a burst on a starved host).
+        pub = declare_control_publisher(a, "t/x", block=True)
         assert wait_for(lambda: pub.matching_status, 30.0)
         for i in range(20):
             pub.put(encode(master(i)))

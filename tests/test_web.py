@@ -286,9 +286,11 @@ def test_browser_drag_moves_master_and_slave(tmp_path: Path, artifacts: Path) ->
             assert all(x.echo_seq == x.seq - 250 for x in slave_states if x.t_send >= t_m)
             assert 0.24 <= lag_ref <= 0.26, f"the slave's reference moved {lag_ref:.3f} s after " \
                 f"the master\n{trace}"
-            # The fit scatters with the slave's wander (0.200-0.365 s seen from rests; the reference, noise-free,
-            # is the exact check above): behind the master, by more than 0.1 s as before, and within 1.5 s.
-            assert 0.1 < lag < 1.5, f"the slave's path lies {lag:.3f} s behind the master's (delay 0.25 s)\n{trace}"
+            # The slave itself: it leaves its rest (by more than its wander) only after its reference moved,
+            # and within 1.5 s of the master. The best-fit shift of its path (in the trace) is not judged:
+            # over a slow ramp of the master's it is ill-conditioned (0.040-0.365 s seen on fresh clones).
+            assert t_r < t_s < t_m + 1.5, f"the slave left its rest {t_s - t_m:.3f} s after the master, its " \
+                f"reference {lag_ref:.3f} s after\n{trace}"
             page.wait_for_function("() => document.body.innerText.includes('coupled to target')")
 
             step("master and slave moved")

@@ -27,6 +27,13 @@ so with the gates open this delays stage ``j`` by ``j - 1`` samples and changes 
 of a step. The gates are evaluated on the current sample for every stage: on ``e = u - x̂``
 (explicit) or on the predicted error ``w = u - x̂ - h x̃`` (implicit, where ``u - x̂`` would
 include one sample of motion).
+
+``"implicit-cell"`` is the implicit form with the encoder's quantisation taken into the first
+stage: a reading ``y`` says only that the position lies in ``[y − Δ/2, y + Δ/2]``, so the predicted
+error is measured from that cell (zero inside it). With ``h²α1`` larger than the cell, the plain
+implicit form's exact-sliding step lands on ``y`` every sample and ``x̃2`` becomes the raw
+backward difference (the quantisation floor ``Δ / (h √6)`` RMS); from the cell, a prediction
+inside it is kept, so ``x̃2`` integrates rather than copies. docs/observer.md has the numbers.
 """
 
 from __future__ import annotations
@@ -82,22 +89,33 @@ class SuperTwistingParams:
         discretization: ``"explicit"`` (forward Euler) or ``"implicit"`` (closed-form
             implicit Euler of each stage, no numerical chattering).
         output: report ``x̃2, x̃3`` (``"tilde"``) or ``x̂2, x̂3`` (``"hat"``) as ``dq, ddq``.
+        cell: For ``"implicit-cell"``: half the encoder's quantum ``Δ/2`` (rad). The first stage
+            then takes the measurement as the cell ``[y − cell, y + cell]`` the true position lies
+            in, and corrects only a predicted position outside it (the projection on the cell).
+            On a fine encoder with the paper's gains, ``h²α1`` is several quanta, so plain
+            ``"implicit"`` lands on ``y`` at every sample and its ``x̃2`` is the raw backward
+            difference of the encoder (docs/observer.md).
     """
 
     lam: tuple[float, float, float] = (30.0, 75.0, 130.0)
     alpha: tuple[float, float, float] = (250.0, 150.0, 200.0)
     eps: tuple[float, float] = (0.01, 0.05)
-    discretization: Literal["explicit", "implicit"] = "implicit"
+    discretization: Literal["explicit", "implicit", "implicit-cell"] = "implicit"
     output: Literal["tilde", "hat"] = "tilde"
+    cell: float = 0.0
 
     def __post_init__(self) -> None:
         _check_positive("lam", self.lam, 3)
         _check_positive("alpha", self.alpha, 3)
         _check_positive("eps", self.eps, 2)
-        if self.discretization not in ("explicit", "implicit"):
-            raise ValueError(f"discretization = {self.discretization!r}: must be 'explicit' or 'implicit'")
+        if self.discretization not in ("explicit", "implicit", "implicit-cell"):
+            raise ValueError(f"discretization = {self.discretization!r}: must be 'explicit', 'implicit' or "
+                             "'implicit-cell'")
         if self.output not in ("tilde", "hat"):
             raise ValueError(f"output = {self.output!r}: must be 'tilde' or 'hat'")
+        c = self.cell
+        if isinstance(c, bool) or not isinstance(c, int | float) or not math.isfinite(c) or c < 0:
+            raise ValueError(f"cell = {c!r}: must be a finite half-width >= 0 (rad)")
 
     @classmethod
     def levant(cls, lipschitz: tuple[float, float, float], **kwargs: Any) -> SuperTwistingParams:
@@ -111,10 +129,21 @@ class SuperTwistingParams:
             lipschitz: ``(L1, L2, L3)``, bounds of acceleration, jerk and snap.
             **kwargs: Other fields of :class:`SuperTwistingParams`.
         """
-        _check_positive("lipschitz", tuple(lipschitz), 3)
-        lam = tuple(1.5 * math.sqrt(L) for L in lipschitz)
-        alpha = tuple(1.1 * L for L in lipschitz)
-        return cls(lam=lam, alpha=alpha, **kwargs)  # type: ignore[arg-type]
+        lam, alpha = levant_gains(lipschitz)
+        return cls(lam=lam, alpha=alpha, **kwargs)
+
+
+def levant_gains(lipschitz: tuple[float, ...]) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """``(λ, α)`` of the three stages by Levant's rule ``λ = 1.5 √L``, ``α = 1.1 L``.
+
+    Levant, "Robust exact differentiation via sliding mode technique", Automatica 34(3), 1998.
+    Stage ``j`` differentiates a signal whose second derivative is ``y^(j+1)``, so ``L_j`` bounds
+    ``|q̈|``, ``|q⃛|``, ``|q⁽⁴⁾|`` respectively.
+    """
+    _check_positive("lipschitz", tuple(lipschitz), 3)
+    lam = tuple(1.5 * math.sqrt(L) for L in lipschitz)
+    alpha = tuple(1.1 * L for L in lipschitz)
+    return lam, alpha  # type: ignore[return-value]
 
 
 @dataclass(frozen=True, slots=True)
@@ -151,7 +180,7 @@ def _frozen(a: np.ndarray) -> np.ndarray:
 
 @njit(cache=True)
 def _st_kernel(xh: np.ndarray, xt: np.ndarray, y: np.ndarray, h: float, lam: np.ndarray, alpha: np.ndarray,
-               eps1: float, eps2: float, implicit: bool) -> tuple[np.ndarray, np.ndarray, bool]:
+               eps1: float, eps2: float, implicit: bool, cell: float) -> tuple[np.ndarray, np.ndarray, bool]:
     """One sample of the three stages for every joint (compiled: ~1 µs instead of ~26 numpy calls).
 
     Stage ``j`` reads the previous stage's ``x̃`` as it was at the start of the step, as in the
@@ -173,6 +202,10 @@ def _st_kernel(xh: np.ndarray, xt: np.ndarray, y: np.ndarray, h: float, lam: np.
                 # s = sign(w) and r = |e⁺|^½ solves r² + hλ r − (|w| − h²α) = 0. Both cases:
                 # x̂⁺ − x̂ = h x̃ + (hλ √(mx + h²λ²/4 − h²α) + h²α − h²λ²/2) s, mx = max(|w|, h²α).
                 w = u - xh[j, i] - h * xt[j, i]
+                if j == 0:
+                    # The encoder says only that q lies in its cell [y − cell, y + cell]: a predicted
+                    # position inside it is no error (the projection on the cell; cell = 0: none).
+                    w -= min(max(w, -cell), cell)
                 err[j] = abs(w)
                 mx = max(err[j], c)
                 sgn = w / mx
@@ -203,7 +236,8 @@ class SuperTwistingObserver:
         self.params, self.n, self.dt = params, n, float(dt)
         self._lam, self._alpha = np.array(params.lam, float), np.array(params.alpha, float)
         self._eps1, self._eps2 = float(params.eps[0]), float(params.eps[1])
-        self._implicit = params.discretization == "implicit"
+        self._implicit = params.discretization in ("implicit", "implicit-cell")
+        self._cell = params.cell if params.discretization == "implicit-cell" else 0.0
         self._hat = params.output == "hat"
 
     def initial_state(self, y0: np.ndarray) -> SuperTwistingState:
@@ -218,7 +252,7 @@ class SuperTwistingObserver:
         Pure: ``x`` is not touched; the new state's arrays are fresh and read-only.
         """
         xh, xt, converged = _st_kernel(x.xhat, x.xtil, np.asarray(y, float), self.dt, self._lam, self._alpha,
-                                       self._eps1, self._eps2, self._implicit)
+                                       self._eps1, self._eps2, self._implicit, self._cell)
         xh, xt = _frozen(xh), _frozen(xt)
         if self._hat:
             est = Estimate(xh[0], xh[1], xh[2], converged)

@@ -87,8 +87,11 @@ def decode_step(payload: bytes) -> Step:
 class SeqStream:
     """A site's messages by ``seq``, as an observer of a lockstep run receives them (a Zenoh callback).
 
-    A site answers a repeated step with the message it already sent: such repeats are counted, and
-    a repeat that differs from the first is recorded in ``conflicts`` (it must never happen).
+    A site answers a repeated step with the message it already sent: such repeats are counted. A
+    message for a step that differs from the one seen first is recorded in ``conflicts`` and kept in
+    its place: it happens only when a site died right after publishing a step that reached this
+    observer but not the proxy, which then hands that step again to the restarted site, whose
+    answer is the one the run goes on from.
     """
 
     def __init__(self) -> None:
@@ -109,6 +112,7 @@ class SeqStream:
             self.repeats += 1
             if first != payload:
                 self.conflicts.append(seq)
+                self.by_seq[seq] = payload
 
     def messages(self) -> list[bytes]:
         """In ``seq`` order."""
