@@ -19,7 +19,7 @@ def add_override_flags(ap: argparse.ArgumentParser, *, scenario_required: bool =
     ap.add_argument("--delay", type=float, help="one-way delay T in seconds (both directions)")
     ap.add_argument("--duration", type=float, help="simulated seconds")
     ap.add_argument("--seed", type=int, help="seed of sensors, channel and random signals")
-    ap.add_argument("--controller", help="slave control law (default: the scenario's)")
+    ap.add_argument("--controller", help="control law of both sites (default: the scenario's)")
     ap.add_argument("--observer", help="super-twisting | finite-difference")
 
 

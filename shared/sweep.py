@@ -42,8 +42,6 @@ from teleop_lab.shared.analysis import stability
 from teleop_lab.shared.analysis.series import Recorder
 from teleop_lab.shared.blocks import pd_controller
 from teleop_lab.shared.factory import CONTROLLERS, force_scale, matrix, pd_params
-
-# The comparison needs a few fields beyond the experiment's series (shared.analysis.series).
 from teleop_lab.shared.record.experiment_record import write_experiment_record
 from teleop_lab.shared.results import Result, SimulationError, jsonable
 from teleop_lab.shared.scenario import Scenario, ScenarioError, load

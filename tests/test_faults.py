@@ -387,7 +387,7 @@ class TestScriptedMaster:
         assert holds[3600.0] <= max(holds[0.0], 0.2) and holds[-3600.0] <= max(holds[0.0], 0.2), holds
 
 
-# --- the same rules in process, cheap and exact: what SlaveSite lacks today -----------------------
+# --- the same rules in process, cheap and exact: SlaveSite.receive on its own ------------------------
 
 
 def _msg(seq: int, q: np.ndarray) -> MasterState:

@@ -1,10 +1,11 @@
 """``teleop web``: the viser virtual human operator and live visualizer, over Zenoh only.
 
-The page is one more participant on the bus: it reads the master's and the slave's state, the
-services' stats and liveliness, and publishes operator commands, slave settings and proxy
-settings. Threads: Zenoh buffers the 1 kHz streams (no Python on its threads for them); one UI
-thread drains them at ``--rate`` Hz and updates the scene, the plots and the status; viser's GUI
-callbacks only validate and publish (:mod:`web.actions`).
+The page is one more participant on the bus: it reads the master's and the slave's state (and a
+simulated slave's ground truth, for the plots), the services' stats and liveliness, and publishes
+operator commands, master and slave settings and proxy settings. Threads: Zenoh buffers the 1 kHz
+streams (no Python on its threads for them); one UI thread drains them at ``--rate`` Hz and updates
+the scene, the plots and the status; viser's GUI callbacks only validate and publish
+(:mod:`web.actions`).
 """
 
 from __future__ import annotations

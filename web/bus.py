@@ -4,7 +4,8 @@ The page is one more participant on the bus. Receiving never runs Python on Zeno
 1 kHz streams: they land in ``RingChannel`` buffers (bounded, never block the network, drop the
 oldest when full) that the UI thread drains at ~30 Hz. The low-rate streams (stats JSON,
 liveliness, commands seen on the bus) use tiny callbacks that only store bytes. Sending happens on
-GUI callback threads: a ``put`` for the operator and the slave, a ``get`` for the proxy's settings.
+GUI callback threads: a ``put`` for the operator, the master's and the slave's settings, a ``get`` for
+the proxy's settings. The simulated slave's ground truth (``slave/truth``) is read for the plots only.
 """
 
 from __future__ import annotations

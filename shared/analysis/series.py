@@ -12,7 +12,7 @@ import numpy as np
 
 from teleop_lab.shared.messages import MasterState, SlaveState, SlaveTruth
 
-# Series name -> message field. Master fields are prefixed m_, slave fields s_.
+# Series name -> message field (a name ending in _m is the master's, _s / _s_meas the slave's).
 MASTER_FIELDS = {"q_m": "q", "dq_m": "dq", "ddq_m": "ddq", "f_h": "f_h", "tau_h": "tau_h",
                  "tau_f": "tau_f", "f_e_echo": "f_e_echo", "u_m": "u"}
 SLAVE_FIELDS = {"q_s_meas": "q", "f_e": "f_e", "q_ref": "q_ref", "dq_hat": "dq_hat",

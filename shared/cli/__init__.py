@@ -19,7 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("teleop_lab.shared.cli.demo", "router, master, slave, netem and web as processes on this machine"),
     "master": ("teleop_lab.master_app.service", "the master site service (1 kHz, over Zenoh)"),
     "slave": ("teleop_lab.slave_app.service", "the slave site service (1 kHz, over Zenoh)"),
-    "netem": ("teleop_lab.netem.service", "the constant-delay proxy between master and slave"),
+    "netem": ("teleop_lab.netem.service", "the delay proxy between master and slave (delay, jitter, loss)"),
     "router": ("teleop_lab.shared.transport.router", "a Zenoh router in Python"),
     "web": ("teleop_lab.web.app", "the viser virtual operator and live visualizer"),
     "record": ("teleop_lab.shared.cli.records:record_main", "record a distributed run's Zenoh streams into MCAP"),

@@ -4,7 +4,7 @@ Two kinds of record, two ways to the series that ``shared.analysis.metrics.compu
 ``figures.paper_figures`` take:
 
 - **experiment** (``record.mcap`` written by ``teleop experiment``): the series are rebuilt
-  exactly (one master and one slave message per tick, floats exact) and judged with the
+  exactly (one master, one slave and one truth message per tick, floats exact) and judged with the
   scenario's ``K_p`` and delay, so ``metrics.json`` comes out identical to the experiment's
   (``realtime_factor``, a wall-clock measurement of the run, is copied from the record).
 - **live** (``teleop record``): the series follow the slave's stream (``/slave/state``, its own

@@ -83,12 +83,12 @@ class Keys:
 
     @property
     def slave_config(self) -> str:
-        """Run-time settings of the slave (JSON: wall, observer, reset)."""
+        """Run-time settings of the slave (JSON: wall, observer, controller, reset)."""
         return self._k("slave/config")
 
     @property
     def master_config(self) -> str:
-        """Run-time settings of the master (JSON: reset)."""
+        """Run-time settings of the master (JSON: controller, reset)."""
         return self._k("master/config")
 
     @property
