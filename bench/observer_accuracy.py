@@ -82,12 +82,14 @@ def machine() -> str:
 
 
 FORMS: dict[str, dict] = {
-    # name -> SuperTwistingParams fields (open loop) / scenario observer overrides (closed loop)
+    # name -> discretisation and gains: the paper's (the scenario's own in closed loop, Table 1 in open
+    # loop) or Levant's rule on observer.bounds
     "explicit, paper gains": {"discretization": "explicit", "paper": True},
-    "implicit, paper gains": {"discretization": "implicit", "paper": True},
+    "implicit, paper gains (default)": {"discretization": "implicit", "paper": True},
     "implicit, rule gains": {"discretization": "implicit"},
-    "implicit-cell, rule gains (default)": {"discretization": "implicit-cell"},
+    "implicit-cell, rule gains": {"discretization": "implicit-cell"},
 }
+DEFAULT, CELL = "implicit, paper gains (default)", "implicit-cell, rule gains"
 MAIN = list(FORMS)  # the forms of the tables; the bound sweep adds more below
 PAPER_GAINS = {"lam": (30.0, 75.0, 130.0), "alpha": (250.0, 150.0, 200.0)}  # Table 1 (1-DOF case)
 CLOSED = ["paper-1dof", "paper-2dof-sine", "paper-2dof-random", "coarse-2dof-random", "coarse-1dof-small"]
@@ -139,8 +141,8 @@ def closed_case(args: tuple[str, str]) -> dict:
     name, form_name = args
     form = FORMS[form_name]
     over: dict[str, object] = {"duration": CLOSED_S, "observer.discretization": form["discretization"]}
-    if form.get("paper"):
-        over |= {"observer.lam": list(PAPER_GAINS["lam"]), "observer.alpha": list(PAPER_GAINS["alpha"])}
+    if not form.get("paper"):
+        over |= {"observer.lam": [], "observer.alpha": []}  # Levant's rule on observer.bounds
     if "bounds" in form:
         over["observer.bounds"] = list(form["bounds"])
     sc = load(name, over)
@@ -201,8 +203,10 @@ def main() -> None:
         "`implicit` (each stage's set-valued sign solved in closed form) and `implicit-cell` (implicit, the "
         "first stage taking the encoder reading as its quantisation cell `[y − Δ/2, y + Δ/2]`), and the "
         "finite-difference baseline (backward difference + 20 Hz first-order low-pass). *Paper gains*: "
-        "Table 1's λ = 30, 75, 130, α = 250, 150, 200. *Rule gains* (the default): Levant's rule "
-        "λ = 1.5 √L, α = 1.1 L on the default bounds `observer.bounds` = "
+        "the scenario's own (Table 1's λ = 30, 75, 130, α = 250, 150, 200 on 1-DOF and in open loop; Table 2's "
+        "λ = 25, 40, 90, α = 385, 650, 900 on 2-DOF): the default. *Rule gains* (`observer.lam = []`, "
+        "`observer.alpha = []`): Levant's rule "
+        "λ = 1.5 √L, α = 1.1 L on the bounds `observer.bounds` = "
         f"{', '.join(f'{b:g}' for b in bounds)} (|q̈| rad/s², |q⃛| rad/s³, |q⁽⁴⁾| rad/s⁴): "
         f"λ = {', '.join(f'{x:.1f}' for x in lam)}, α = {', '.join(f'{x:g}' for x in alpha)} "
         "(the |q̈| bound from the sweep at the end). *Floor*: `Δ / (Ts √6)`, the RMS "
@@ -227,7 +231,7 @@ def main() -> None:
             "alongside in the default form's run.", "",
             "| scenario | floor | " + " | ".join(MAIN) + " | FD (default's run) |", "|" + "---|" * (3 + len(MAIN))]
     by = {(r["name"], r["form"]): r for r in cl}
-    default = "implicit-cell, rule gains (default)"
+    default = DEFAULT
     for name in CLOSED:
         cells = []
         for f in MAIN:
@@ -251,37 +255,91 @@ def main() -> None:
     best = min(score, key=score.get)
     chosen = ObserverConfig().bounds[0]
     out += ["", f"Criterion: the lowest mean over these scenarios of velocity RMSE / floor: L1 = {best:g} "
-            f"({score[best]:.3f}); the default is {chosen:g}"
+            f"({score[best]:.3f}); `observer.bounds` holds {chosen:g}"
             + (" (the same)." if best == chosen else f" ({score[chosen]:.3f}): not the best of this run.")]
-    out += ["", "## What it shows", "", *notes(ol, by, default), ""]
+    restart = {f: switch_back(f) for f in (DEFAULT, CELL)}
+    out += ["", "## A restart while the slave moves", "",
+            f"`{SWITCH_ON}`, in process: ismc for {SWITCH_S[0]:g} s, `pd` for {SWITCH_S[1]:g} s, ismc again (each "
+            "switch restarts both sites from rest, as a service's `configure` does, while the slave moves); "
+            f"tracking NRMSE (live-metrics rule) over {SWITCH_S[2]:g} s after the switch back, against before the "
+            "first switch.", "", "| form | before | after the switch back | ratio |", "|---|---|---|---|"]
+    for f, (b, a) in restart.items():
+        out.append(f"| {f} | {b:.4f} | {a:.4f} | {a / b:.1f}× |")
+    out += ["", "## What it shows", "", *notes(ol, by, default), *restart_notes(restart), ""]
     text = "\n".join(out)
     print(text)
     (ROOT / "docs").mkdir(exist_ok=True)
     (ROOT / "docs" / "observer.md").write_text(text)
 
 
+SWITCH_ON, SWITCH_S = "paper-2dof-sine", (3.0, 3.0, 3.0)
+
+
+def switch_back(form_name: str) -> tuple[float, float]:
+    """Tracking NRMSE before a switch to pd and in the seconds after switching back to ismc."""
+    from teleop_lab.shared.loop import build
+    from teleop_lab.shared.scenario import load
+    from teleop_lab.shared.transport.live_metrics import tracking
+
+    form = FORMS[form_name]
+    over: dict[str, object] = {"duration": sum(SWITCH_S), "observer.discretization": form["discretization"]}
+    if not form.get("paper"):
+        over |= {"observer.lam": [], "observer.alpha": []}
+    sc = load(SWITCH_ON, over)
+    loop = build(sc)
+    rows: list[tuple[float, bool, np.ndarray, np.ndarray]] = []
+    marks = np.cumsum([SWITCH_S[0], SWITCH_S[1], SWITCH_S[2]])
+    k_end = round(marks[-1] / sc.dt)
+    for k in range(k_end):
+        t = k * sc.dt
+        if k == round(marks[0] / sc.dt) or k == round(marks[1] / sc.dt):
+            law = "pd" if k == round(marks[0] / sc.dt) else "ismc"
+            loop.master = loop.master.configure(t, f'{{"controller": "{law}"}}')
+            loop.slave = loop.slave.configure(t, f'{{"controller": "{law}"}}')
+        _, s, _ = loop.step(t)
+        rows.append((t, s.hold, np.asarray(s.q, float), np.asarray(s.q_ref, float)))
+
+    def score(t0: float, t1: float) -> float:
+        sel = [r for r in rows if t0 <= r[0] < t1]
+        series = {"t": np.array([r[0] for r in sel]), "hold": np.array([r[1] for r in sel]),
+                  "q_s_meas": np.array([r[2] for r in sel]), "q_ref": np.array([r[3] for r in sel])}
+        return tracking(series)["tracking_nrmse"]
+
+    return score(0.0, marks[0]), score(marks[1] + sc.channel.delay, marks[2])
+
+
+def restart_notes(restart: dict[str, tuple[float, float]]) -> list[str]:
+    lines = []
+    for f, (b, a) in restart.items():
+        ok = a <= 3 * b
+        lines.append(f"- After a restart while moving, {f}: tracking NRMSE {a:.4f} against {b:.4f} before "
+                     f"({a / b:.1f}×; criterion of tests/test_web_controller.py: ≤ 3×): "
+                     + ("recovers." if ok else "does not recover."))
+    d, c = restart[DEFAULT], restart[CELL]
+    if c[1] > 3 * c[0] >= 0 and d[1] <= 3 * d[0]:
+        lines.append(f"- So {CELL} is not the default: it observes (it beats the floor above) but does not recover "
+                     "from a restart while the slave moves, which the default does.")
+    return lines
+
+
 def notes(ol: list[dict], by: dict, default: str) -> list[str]:
     """Each sentence with its number and the criterion that decides it."""
     lines = []
-    paper_impl = "implicit, paper gains"
     for name in CLOSED:
-        d, p = by[(name, default)], by[(name, paper_impl)]
-        if "error" in d:
-            lines.append(f"- **{name}**: the default form diverged ({d['error']}).")
+        d, c = by[(name, default)], by[(name, CELL)]
+        if "error" in d or "error" in c:
+            lines.append(f"- **{name}**: a form diverged ({d.get('error') or c.get('error')}).")
             continue
-        below_floor = d["vel"] < d["floor"]
-        below_fd = d["vel"] < d["fd"]
-        old = "" if "error" in p else (f"; the implicit form with the paper's gains: {p['vel']:.4f} rad/s, "
-                                        f"= raw {p['equal_raw']:.0%}")
         lines.append(
-            f"- **{name}**: default velocity RMSE {d['vel']:.4f} rad/s, "
-            f"{'below' if below_floor else 'not below'} the floor {d['floor']:.4f} (criterion: RMSE < floor) and "
-            f"{'below' if below_fd else 'not below'} FD + 20 Hz on the same trajectory ({d['fd']:.4f}); "
-            f"= raw in {d['equal_raw']:.0%} of the moving samples (the 5 % this project aims for: "
-            f"{'met' if d['equal_raw'] <= 0.05 else 'not met'}){old}.")
+            f"- **{name}**: the default's velocity RMSE {d['vel']:.4f} rad/s, = raw in {d['equal_raw']:.0%} of the "
+            f"moving samples; {CELL} {c['vel']:.4f} rad/s, "
+            f"{'below' if c['vel'] < c['floor'] else 'not below'} the floor {c['floor']:.4f} (criterion: RMSE < "
+            f"floor), {'below' if c['vel'] < c['fd'] else 'not below'} FD + 20 Hz on its own trajectory "
+            f"({c['fd']:.4f}), = raw in {c['equal_raw']:.0%} (the 5 % this project aims for: "
+            f"{'met' if c['equal_raw'] <= 0.05 else 'not met'}).")
     for row in ol:
         bits, amp, freq, noise = row["case"]
-        v, r = row["forms"][default]
+        v = row["forms"][CELL][0]
         fd = row["forms"]["FD + 20 Hz LPF"][0]
         acc = amp * (2 * math.pi * freq) ** 2
         if v > row["floor"] and v > fd:
@@ -289,7 +347,7 @@ def notes(ol: list[dict], by: dict, default: str) -> list[str]:
 
             nz = f", {noise * 1e3:g} mrad noise" if noise else ""
             lines.append(
-                f"- Open loop, {bits}-bit, {amp} rad at {freq} Hz{nz}: the default form loses (velocity RMSE {v:.3f} "
+                f"- Open loop, {bits}-bit, {amp} rad at {freq} Hz{nz}: {CELL} loses (velocity RMSE {v:.3f} "
                 f"against FD {fd:.3f}): the motion's |q̈| reaches {acc:.0f} rad/s², above the bound "
                 f"{ObserverConfig().bounds[0]:g} its gains are made for (criterion: RMSE above both the floor and FD).")
     return lines

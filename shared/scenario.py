@@ -96,21 +96,25 @@ class ObserverConfig:
     """The slave's velocity/acceleration estimator (eq. 41–45, or the baseline).
 
     Attributes:
-        lam, alpha: The three stages' gains λ, α; empty (the default): Levant's rule on ``bounds``
-            (``λ = 1.5 √L``, ``α = 1.1 L`` per stage, :func:`shared.blocks.observer.levant_gains`).
-        bounds: ``L1, L2, L3``: the bounds of the slave's ``|q̈|``, ``|q⃛|``, ``|q⁽⁴⁾|`` the gains are
-            made for (rad/s², rad/s³, rad/s⁴); docs/observer.md says how the defaults were chosen.
-        discretization: ``implicit-cell`` (default): implicit, the measurement taken as its
-            encoder cell (``Δ/2`` either side, ``Δ = 2π / encoder.counts_per_rev``); ``implicit``:
-            implicit on the reading itself; ``explicit``: forward Euler.
+        lam, alpha: The three stages' gains λ, α (default: the paper's Table 1); empty (``[]``):
+            Levant's rule on ``bounds`` (``λ = 1.5 √L``, ``α = 1.1 L`` per stage,
+            :func:`shared.blocks.observer.levant_gains`).
+        bounds: ``L1, L2, L3``: the bounds of the slave's ``|q̈|``, ``|q⃛|``, ``|q⁽⁴⁾|`` the rule's
+            gains are made for (rad/s², rad/s³, rad/s⁴); docs/observer.md says how they were chosen.
+        discretization: ``implicit`` (default): each stage's sign solved implicitly; ``implicit-cell``:
+            implicit, the measurement taken as its encoder cell (``Δ/2`` either side,
+            ``Δ = 2π / encoder.counts_per_rev``); ``explicit``: forward Euler. docs/observer.md
+            compares them (with the paper's gains on a 17-bit encoder, ``implicit`` is the raw
+            backward difference; ``implicit-cell`` with the rule's gains is not, but it does not
+            recover from a restart while the slave moves).
     """
 
     kind: Literal["super-twisting", "finite-difference"] = "super-twisting"
-    lam: tuple[Positive, ...] = ()
-    alpha: tuple[Positive, ...] = ()
+    lam: tuple[Positive, ...] = (30.0, 75.0, 130.0)
+    alpha: tuple[Positive, ...] = (250.0, 150.0, 200.0)
     bounds: tuple[Positive, Positive, Positive] = (20.0, 1000.0, 10000.0)
     eps: tuple[Positive, Positive] = (0.01, 0.05)
-    discretization: Literal["explicit", "implicit", "implicit-cell"] = "implicit-cell"
+    discretization: Literal["explicit", "implicit", "implicit-cell"] = "implicit"
     output: Literal["tilde", "hat"] = "tilde"
     fd_cutoff_hz: Positive = 20.0
 

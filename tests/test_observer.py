@@ -361,10 +361,11 @@ def test_cell_must_be_a_finite_half_width() -> None:
 
 
 @pytest.mark.parametrize("name", ["paper-1dof", "paper-2dof-sine"])
-def test_default_observer_observes_in_the_closed_loop(name: str) -> None:
-    """The scenario's default observer (implicit-cell, Levant's rule on the stated bounds) against
-    the quantisation floor Δ/(Ts √6) of the raw backward difference, and against copying it: the
-    implicit form with the paper's gains equals the raw difference in every moving sample."""
+def test_implicit_cell_observes_where_the_default_copies_the_difference(name: str) -> None:
+    """implicit-cell with Levant's rule on the stated bounds, in the closed loop, against the
+    quantisation floor Δ/(Ts √6) of the raw backward difference and against copying it; the default
+    (the paper's gains, implicit) equals the raw difference in every moving sample (docs/observer.md:
+    it stays the default because implicit-cell does not recover from a restart while moving)."""
     from teleop_lab.shared.experiment import run as run_experiment
     from teleop_lab.shared.scenario import load
 
@@ -378,11 +379,10 @@ def test_default_observer_observes_in_the_closed_loop(name: str) -> None:
         floor = 2 * math.pi / sc.encoder.counts_per_rev / sc.dt / math.sqrt(6)
         return float(rms(s["dq_hat"][sel] - s["dq_s"][sel], axis=None)), equal, floor
 
-    v, equal, floor = velocity({})
-    v_old, equal_old, _ = velocity({"observer.discretization": "implicit", "observer.lam": [30.0, 75.0, 130.0],
-                                    "observer.alpha": [250.0, 150.0, 200.0]})
-    print(f"\n{name}: default {v:.4f} rad/s, = raw {equal:.0%}; implicit with the paper's gains {v_old:.4f}, "
+    v, equal, floor = velocity({"observer.discretization": "implicit-cell", "observer.lam": [], "observer.alpha": []})
+    v_old, equal_old, _ = velocity({})
+    print(f"\n{name}: implicit-cell {v:.4f} rad/s, = raw {equal:.0%}; the default {v_old:.4f}, "
           f"= raw {equal_old:.0%}; floor {floor:.4f}")
-    assert equal_old > 0.99  # the finding the default answers: the old default copied the difference
+    assert equal_old > 0.99  # the finding: the default copies the difference
     assert v < 0.8 * floor  # measured 0.61 (1-DOF) and 0.39 (2-DOF) of the floor
     assert equal < 0.5  # measured 22-25 %: the exact-sliding steps at cell edges (docs/observer.md)

@@ -1,0 +1,191 @@
+"""CPU of the services against the floor of a minimal 1 kHz Python Zenoh service, in one run.
+
+The floor: two minimal site-like services (a deadline loop at 1 kHz that sleeps, never spins; per
+tick one 160-byte ``put`` and a drain of a ``FifoChannel`` subscriber, no Python callback) talking
+through a Python router, with a minimal forwarder between them on the path the proxy takes
+(publisher → router → forwarder → router → subscriber; the forwarder blocks on its channel).
+Then ``teleop demo --headless`` (real time) on the same machine, minutes later in the same
+invocation. Every figure is a share of one core over the same window length, and the services'
+figures are printed as ratios to the floor's: site services to the minimal service, netem to the
+forwarder, the demo supervisor to the minimal service.
+
+Run ``python bench/services_cpu.py`` (about 1.5 minutes); it prints a markdown report and writes
+``docs/bench-cpu.md``. Nothing here is a test: the numbers move with the host's load, which the
+report gives at the start and the end.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import socket
+import subprocess
+import sys
+import time
+from importlib.metadata import version
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+WINDOW_S = 20.0
+WARMUP_S = 4.0
+TICK = os.sysconf("SC_CLK_TCK")
+
+MINIMAL = """
+import sys, time, zenoh
+ep, pub_key, sub_key = sys.argv[1:4]
+conf = zenoh.Config()
+for k, v in (("mode", '"client"'), ("connect/endpoints", f'["{ep}"]'), ("scouting/multicast/enabled", "false")):
+    conf.insert_json5(k, v)
+with zenoh.open(conf) as s:
+    pub = s.declare_publisher(pub_key, congestion_control=zenoh.CongestionControl.DROP,
+                              priority=zenoh.Priority.REAL_TIME, express=True)
+    sub = s.declare_subscriber(sub_key, zenoh.handlers.FifoChannel(1024))
+    payload, period, got = bytes(160), 0.001, 0
+    t = time.monotonic()
+    while True:
+        t += period
+        pub.put(payload)
+        while sub.try_recv() is not None:
+            got += 1
+        late = t - time.monotonic()
+        if late > 0:
+            time.sleep(late)
+        else:
+            t = time.monotonic()  # an overrun: re-anchor, never replay a burst
+"""
+
+FORWARDER = """
+import sys, zenoh
+ep, src, dst = sys.argv[1:4]
+conf = zenoh.Config()
+for k, v in (("mode", '"client"'), ("connect/endpoints", f'["{ep}"]'), ("scouting/multicast/enabled", "false")):
+    conf.insert_json5(k, v)
+with zenoh.open(conf) as s:
+    pub = s.declare_publisher(dst, congestion_control=zenoh.CongestionControl.BLOCK,
+                              priority=zenoh.Priority.REAL_TIME, express=True)
+    sub = s.declare_subscriber(src, zenoh.handlers.FifoChannel(4096))
+    while True:
+        pub.put(sub.recv().payload)
+"""
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def cpu_s(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / TICK  # utime + stime
+
+
+def shares(pids: dict[str, int], seconds: float) -> dict[str, float]:
+    """Per process: CPU seconds over ``seconds`` of wall time, as a share of one core."""
+    t0, c0 = time.monotonic(), {n: cpu_s(p) for n, p in pids.items()}
+    time.sleep(seconds)
+    dt = time.monotonic() - t0
+    return {n: (cpu_s(p) - c0[n]) / dt for n, p in pids.items()}
+
+
+def spawn(*args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, *args], cwd=ROOT, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+
+
+def stop(procs: list[subprocess.Popen]) -> None:
+    for p in procs:
+        p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
+def floor() -> dict[str, float]:
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    procs = [spawn("-m", "teleop_lab.shared.transport.router", "-l", ep)]
+    try:
+        time.sleep(2.0)
+        # a publishes on a/out, which the forwarder carries to b/in; b answers on b/out straight to a/in.
+        procs.append(spawn("-c", FORWARDER, ep, "a/out", "b/in"))
+        procs.append(spawn("-c", MINIMAL, ep, "a/out", "a/in"))
+        procs.append(spawn("-c", MINIMAL, ep, "b/out", "b/in"))
+        time.sleep(WARMUP_S)
+        return shares(dict(zip(("router", "forwarder", "site a", "site b"), (p.pid for p in procs), strict=True)),
+                      WINDOW_S)
+    finally:
+        stop(procs)
+
+
+def children(pid: int) -> dict[str, int]:
+    """Service name → pid of the demo's children (``python -m teleop_lab.shared.cli NAME``)."""
+    out = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        for child in (task / "children").read_text().split():
+            argv = Path(f"/proc/{child}/cmdline").read_bytes().split(b"\0")
+            out[argv[3].decode() if len(argv) > 3 else child] = int(child)
+    return out
+
+
+def demo() -> dict[str, float]:
+    proc = subprocess.Popen([sys.executable, "-m", "teleop_lab.shared.cli", "demo", "--headless", "--port",
+                             str(free_port())], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+    try:
+        for line in proc.stdout:  # type: ignore[union-attr]
+            if "all services up" in line:
+                break
+        time.sleep(WARMUP_S)
+        pids = children(proc.pid) | {"demo (supervisor)": proc.pid}
+        return shares(pids, WINDOW_S)
+    finally:
+        proc.terminate()
+        try:
+            proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+def machine() -> str:
+    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                if line.startswith("model name")), "unknown CPU")
+    return (f"`{platform.node()}`: {cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, "
+            f"eclipse-zenoh {version('eclipse-zenoh')}")
+
+
+def main() -> None:
+    load0, t0 = os.getloadavg()[0], time.monotonic()
+    fl = floor()
+    dm = demo()
+    load1 = os.getloadavg()[0]
+    site_floor = (fl["site a"] + fl["site b"]) / 2
+    ref = {"master": site_floor, "slave": site_floor, "netem": fl["forwarder"], "router": fl["router"],
+           "demo (supervisor)": site_floor}
+    aims = {"master": 2.0, "slave": 2.0, "netem": 2.5, "demo (supervisor)": 0.3}
+    rows = ["# Services' CPU against the floor (`bench/services_cpu.py`)", "",
+            f"Machine: {machine()}. Load average (1 min) {load0:.1f} at the start, {load1:.1f} at the end; "
+            f"run took {time.monotonic() - t0:.0f} s. Each figure: CPU over {WINDOW_S:g} s, after {WARMUP_S:g} s "
+            "of warm-up, as a share of one core.", "",
+            "| floor process | CPU (cores) |", "|---|---|"]
+    rows += [f"| {n} | {v:.3f} |" for n, v in fl.items()]
+    rows += ["", "| `teleop demo --headless` process | CPU (cores) | floor it is held against | ratio | aim |",
+             "|---|---|---|---|---|"]
+    for n, v in dm.items():
+        r = ref.get(n)
+        against = {"netem": "forwarder", "router": "router"}.get(n, "minimal site")
+        aim = aims.get(n)
+        ratio = f"{v / r:.2f}×" if r else "–"
+        verdict = "–" if aim is None or not r else (f"≤ {aim:g}×: " + ("met" if v / r <= aim else "not met"))
+        rows.append(f"| {n} | {v:.3f} | {against} ({r:.3f}) | {ratio} | {verdict} |" if r else
+                    f"| {n} | {v:.3f} | – | – | – |")
+    total = sum(dm.values())
+    rows += ["", f"The whole headless demo: {total:.2f} cores (aim ≤ 0.6: {'met' if total <= 0.6 else 'not met'})."]
+    text = "\n".join(rows) + "\n"
+    print(text)
+    (ROOT / "docs" / "bench-cpu.md").write_text(text)
+
+
+if __name__ == "__main__":
+    main()
