@@ -198,8 +198,8 @@ class ProxyClock:
     def _ready(self, stop: threading.Event) -> int | None:
         """Wait until both sites answer their ``last_step`` queryable (declared after their step
         subscriber: then a step reaches them) and the ``wait_for`` participants have declared their
-        liveliness tokens; returns the first step (0 for a new run, after the sites' last step for
-        a restarted proxy), or None if stopped.
+        liveliness tokens; returns the first step (0 for a new run, after the last step both sites
+        answered for a restarted proxy), or None if stopped.
 
         A queryable, not the sites' tokens: a proxy joining two sites' routers as a peer sees each
         site's queryables, but a liveliness query of it is answered by one router only."""
@@ -213,7 +213,10 @@ class ProxyClock:
                         last[site] = max(last.get(site, -1), int(r.ok.payload.to_string()))
             missing = (set(SITES) - set(last)) | (others - self._alive() if others else set())
             if not missing:
-                return max(last.values()) + 1
+                # After the last step both sites answered: a proxy that died between handing a step to
+                # one site and to the other must hand it again, and the site that answered it already
+                # repeats its answer (SiteClock); starting after the later one would skip a step there.
+                return min(last.values()) + 1
             if time.monotonic() - warned >= self.timeout_s:
                 log.warning("lockstep: waited %.0f s for %s", time.monotonic() - start, ", ".join(sorted(missing)))
                 warned = time.monotonic()

@@ -34,6 +34,7 @@ from tests.harness.net import free_port, zconf
 from tests.harness.web import FLAGS, Collector, WebStack, chromium_or_skip, fake_proxy, step, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
+DELAY_S = 0.25  # the proxy's delay in WebStack (tests/harness/web.py)
 
 
 
@@ -286,11 +287,14 @@ def test_browser_drag_moves_master_and_slave(tmp_path: Path, artifacts: Path) ->
             assert all(x.echo_seq == x.seq - 250 for x in slave_states if x.t_send >= t_m)
             assert 0.24 <= lag_ref <= 0.26, f"the slave's reference moved {lag_ref:.3f} s after " \
                 f"the master\n{trace}"
-            # The slave itself: it leaves its rest (by more than its wander) only after its reference moved,
-            # and within 1.5 s of the master. The best-fit shift of its path (in the trace) is not judged:
-            # over a slow ramp of the master's it is ill-conditioned (0.040-0.365 s seen on fresh clones).
-            assert t_r < t_s < t_m + 1.5, f"the slave left its rest {t_s - t_m:.3f} s after the master, its " \
-                f"reference {lag_ref:.3f} s after\n{trace}"
+            # The slave itself made the master's move: laid over the master's path T later, what is left
+            # is a small part of the move (its wander at rest and its tracking lag). Neither a best-fit
+            # shift nor two threshold crossings judge it: over a slow ramp of the master's both are
+            # ill-conditioned (fresh clones saw a fit of 0.040 s and a crossing 0.181 s after the master).
+            moved, residual_T = made_the_move(seen, keys, t_m - 0.2, t_end, q_rest, q_rest_slave, DELAY_S)
+            print(f"the master moved {moved * 1e3:.1f} mrad RMS; T later the slave is {residual_T * 1e3:.1f} mrad off")
+            assert residual_T < 0.3 * moved, f"the slave's path lies {residual_T * 1e3:.1f} mrad RMS off the " \
+                f"master's T later, for a move of {moved * 1e3:.1f} mrad RMS\n{trace}"
             page.wait_for_function("() => document.body.innerText.includes('coupled to target')")
 
             step("master and slave moved")
@@ -341,6 +345,20 @@ def onset(items: list[tuple[float, bytes]], decode: Callable, field: str, q0, t_
         if np.max(np.abs(np.asarray(getattr(msg, field)) - np.asarray(q0))) > threshold:
             return msg.t_send
     return None
+
+
+def made_the_move(seen: Collector, keys: Keys, t0: float, t1: float, q_rest, q_rest_slave,
+                  delay: float) -> tuple[float, float]:
+    """RMS of the master's displacement from its rest over [t0, t1], and RMS of the slave's
+    displacement at t + delay minus the master's at t (send times, joints pooled)."""
+    dm, ds = master_state_decoder(2).decode, slave_state_decoder(2).decode
+    ms = sorted((dm(p) for _, p in seen.items[keys.master_state]), key=lambda x: x.t_send)
+    ss = sorted((ds(p) for _, p in seen.items[keys.slave_state]), key=lambda x: x.t_send)
+    tm, qm = np.array([x.t_send for x in ms]), np.array([x.q for x in ms], float) - np.asarray(q_rest)
+    ts, qs = np.array([x.t_send for x in ss]), np.array([x.q for x in ss], float) - np.asarray(q_rest_slave)
+    sel = (tm >= t0) & (tm <= t1)
+    err = np.stack([np.interp(tm[sel] + delay, ts, qs[:, j]) - qm[sel, j] for j in range(qm.shape[1])])
+    return float(np.sqrt(np.mean(qm[sel] ** 2))), float(np.sqrt(np.mean(err ** 2)))
 
 
 def follow_lag(seen: Collector, keys: Keys, t0: float, t1: float, q_rest, q_rest_slave,
