@@ -265,7 +265,7 @@ def main() -> None:
             "first switch.", "", "| form | before | after the switch back | ratio |", "|---|---|---|---|"]
     for f, (b, a) in restart.items():
         out.append(f"| {f} | {b:.4f} | {a:.4f} | {a / b:.1f}× |")
-    out += ["", "## What it shows", "", *notes(ol, by, default), *restart_notes(restart), ""]
+    out += ["", "## What it shows", "", *notes(ol, by, default), *restart_notes(restart, by), ""]
     text = "\n".join(out)
     print(text)
     (ROOT / "docs").mkdir(exist_ok=True)
@@ -308,7 +308,7 @@ def switch_back(form_name: str) -> tuple[float, float]:
     return score(0.0, marks[0]), score(marks[1] + sc.channel.delay, marks[2])
 
 
-def restart_notes(restart: dict[str, tuple[float, float]]) -> list[str]:
+def restart_notes(restart: dict[str, tuple[float, float]], by: dict) -> list[str]:
     lines = []
     for f, (b, a) in restart.items():
         ok = a <= 3 * b
@@ -316,9 +316,11 @@ def restart_notes(restart: dict[str, tuple[float, float]]) -> list[str]:
                      f"({a / b:.1f}×; criterion of tests/test_web_controller.py: ≤ 3×): "
                      + ("recovers." if ok else "does not recover."))
     d, c = restart[DEFAULT], restart[CELL]
-    if c[1] > 3 * c[0] >= 0 and d[1] <= 3 * d[0]:
-        lines.append(f"- So {CELL} is not the default: it observes (it beats the floor above) but does not recover "
-                     "from a restart while the slave moves, which the default does.")
+    beats_floor = all(by[(n, CELL)].get("vel", math.inf) < by[(n, CELL)].get("floor", 0.0) for n in CLOSED)
+    if c[1] > 3 * c[0] and d[1] <= 3 * d[0]:
+        lines.append(f"- So {CELL} is not the default: "
+                     + ("it beats the floor in every closed-loop scenario above, but " if beats_floor else "")
+                     + "it does not recover from a restart while the slave moves, which the default does.")
     return lines
 
 

@@ -25,21 +25,26 @@ import time
 from importlib.metadata import version
 from pathlib import Path
 
+from services_latency import children, cpu_s, spawn  # bench/ is this script's directory: on sys.path
+
 ROOT = Path(__file__).resolve().parents[1]
 WINDOW_S = 20.0
 WARMUP_S = 4.0
-TICK = os.sysconf("SC_CLK_TCK")
 
-MINIMAL = """
+# Both floor programs: a client session to the router at argv[1], keys argv[2] (theirs out) and argv[3] (in).
+SESSION = """
 import sys, time, zenoh
-ep, pub_key, sub_key = sys.argv[1:4]
+ep, out_key, in_key = sys.argv[1:4]
 conf = zenoh.Config()
 for k, v in (("mode", '"client"'), ("connect/endpoints", f'["{ep}"]'), ("scouting/multicast/enabled", "false")):
     conf.insert_json5(k, v)
+"""
+
+MINIMAL = SESSION + """
 with zenoh.open(conf) as s:
-    pub = s.declare_publisher(pub_key, congestion_control=zenoh.CongestionControl.DROP,
+    pub = s.declare_publisher(out_key, congestion_control=zenoh.CongestionControl.DROP,
                               priority=zenoh.Priority.REAL_TIME, express=True)
-    sub = s.declare_subscriber(sub_key, zenoh.handlers.FifoChannel(1024))
+    sub = s.declare_subscriber(in_key, zenoh.handlers.FifoChannel(1024))
     payload, period, got = bytes(160), 0.001, 0
     t = time.monotonic()
     while True:
@@ -54,16 +59,11 @@ with zenoh.open(conf) as s:
             t = time.monotonic()  # an overrun: re-anchor, never replay a burst
 """
 
-FORWARDER = """
-import sys, zenoh
-ep, src, dst = sys.argv[1:4]
-conf = zenoh.Config()
-for k, v in (("mode", '"client"'), ("connect/endpoints", f'["{ep}"]'), ("scouting/multicast/enabled", "false")):
-    conf.insert_json5(k, v)
+FORWARDER = SESSION + """
 with zenoh.open(conf) as s:
-    pub = s.declare_publisher(dst, congestion_control=zenoh.CongestionControl.BLOCK,
+    pub = s.declare_publisher(out_key, congestion_control=zenoh.CongestionControl.BLOCK,
                               priority=zenoh.Priority.REAL_TIME, express=True)
-    sub = s.declare_subscriber(src, zenoh.handlers.FifoChannel(4096))
+    sub = s.declare_subscriber(in_key, zenoh.handlers.FifoChannel(4096))
     while True:
         pub.put(sub.recv().payload)
 """
@@ -75,22 +75,12 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def cpu_s(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / TICK  # utime + stime
-
-
 def shares(pids: dict[str, int], seconds: float) -> dict[str, float]:
     """Per process: CPU seconds over ``seconds`` of wall time, as a share of one core."""
     t0, c0 = time.monotonic(), {n: cpu_s(p) for n, p in pids.items()}
     time.sleep(seconds)
     dt = time.monotonic() - t0
     return {n: (cpu_s(p) - c0[n]) / dt for n, p in pids.items()}
-
-
-def spawn(*args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, *args], cwd=ROOT, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True)
 
 
 def stop(procs: list[subprocess.Popen]) -> None:
@@ -108,25 +98,15 @@ def floor() -> dict[str, float]:
     procs = [spawn("-m", "teleop_lab.shared.transport.router", "-l", ep)]
     try:
         time.sleep(2.0)
-        # a publishes on a/out, which the forwarder carries to b/in; b answers on b/out straight to a/in.
-        procs.append(spawn("-c", FORWARDER, ep, "a/out", "b/in"))
+        # a publishes on a/out, which the forwarder carries to b/in; b answers on a/in, straight through the router.
+        procs.append(spawn("-c", FORWARDER, ep, "b/in", "a/out"))  # out_key, in_key: carries a/out to b/in
         procs.append(spawn("-c", MINIMAL, ep, "a/out", "a/in"))
-        procs.append(spawn("-c", MINIMAL, ep, "b/out", "b/in"))
+        procs.append(spawn("-c", MINIMAL, ep, "a/in", "b/in"))
         time.sleep(WARMUP_S)
         return shares(dict(zip(("router", "forwarder", "site a", "site b"), (p.pid for p in procs), strict=True)),
                       WINDOW_S)
     finally:
         stop(procs)
-
-
-def children(pid: int) -> dict[str, int]:
-    """Service name → pid of the demo's children (``python -m teleop_lab.shared.cli NAME``)."""
-    out = {}
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        for child in (task / "children").read_text().split():
-            argv = Path(f"/proc/{child}/cmdline").read_bytes().split(b"\0")
-            out[argv[3].decode() if len(argv) > 3 else child] = int(child)
-    return out
 
 
 def demo() -> dict[str, float]:

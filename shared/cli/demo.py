@@ -340,10 +340,9 @@ def wait_recorded(stats: live.StatsRecorder, steps: int, stop: threading.Event, 
 def lockstep_series(master: list[bytes], slave: list[bytes], truth: list[bytes], dt: float) -> dict:
     """The run's series, as the in-process experiment keeps them, from the sites' messages."""
     rec = Recorder()
-    dm, ds = msgspec.msgpack.Decoder(MasterState), msgspec.msgpack.Decoder(SlaveState)
-    dt_ = msgspec.msgpack.Decoder(SlaveTruth)
+    dm, ds, dtr = (msgspec.msgpack.Decoder(c) for c in (MasterState, SlaveState, SlaveTruth))
     for k, (mb, sb, tb) in enumerate(zip(master, slave, truth, strict=True)):
-        rec.add(k * dt, dm.decode(mb), ds.decode(sb), dt_.decode(tb))
+        rec.add(k * dt, dm.decode(mb), ds.decode(sb), dtr.decode(tb))
     return rec.arrays()
 
 
