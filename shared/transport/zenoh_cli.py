@@ -103,7 +103,10 @@ def install_stop_handlers(stop: threading.Event, reasons: list[str] | None = Non
     def handler(signum: int, _frame: object) -> None:
         if reasons is not None:
             reasons.append(signal.Signals(signum).name)
-        stop.set()
+        # Not stop.set() here: the handler runs on the main thread between two bytecodes, and if that
+        # thread is inside stop.wait() re-taking the event's lock, set() waits for that same lock
+        # forever (seen: `teleop demo` hung on SIGTERM in 1 of 6 stops). A thread takes it when free.
+        threading.Thread(target=stop.set, name="stop-signal", daemon=True).start()
 
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, handler)
