@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 import pinocchio as pin
@@ -132,6 +132,7 @@ def from_urdf(path: str | Path, ee_frame: str | None = None, damping: float | li
     except (OSError, ValueError, RuntimeError) as exc:
         raise ValueError(f"urdf = {str(path)!r}: does not load ({exc})") from None
     if model.nq != model.nv:
+        # nq == nv is also what lets the compiled plant integrate q ⊕ v dt as q + v dt.
         raise ValueError(f"urdf = {str(path)!r}: only joints with nq == nv are supported")
     if ee_frame is None:
         frame = model.nframes - 1
@@ -214,6 +215,49 @@ def _eye(n: int) -> np.ndarray:
         eye = _EYES[n] = np.eye(n)
         eye.flags.writeable = False
     return eye
+
+
+class Dynamics(NamedTuple):
+    """Everything a tick needs of the rigid-body model at one ``(q, q̇)``, from one pass.
+
+    Attributes:
+        M: Joint-space inertia ``M(q)`` of eq. 1–2 (both triangles).
+        nle: ``C(q, q̇) q̇ + g(q)``; the bias torque ``h`` of eq. 1–2 adds the damping ``D q̇``.
+        g: Gravity torque ``g(q)``.
+        x: Task-space position (joints, end-effector ``xy`` or ``xyz``).
+        J: Task Jacobian (task_dim × n), world-aligned at the end effector.
+    """
+
+    M: np.ndarray
+    nle: np.ndarray
+    g: np.ndarray
+    x: np.ndarray
+    J: np.ndarray
+
+
+def dynamics(robot: Robot, q: np.ndarray, dq: np.ndarray) -> Dynamics:
+    """``M``, ``C q̇ + g``, ``g``, ``x_task`` and ``J`` at ``(q, q̇)`` from one Pinocchio pass
+    (``computeAllTerms``; the hot path of every tick: the plant, the control law, the hold torque
+    and the limits all read this one result).
+
+    ``M``, ``nle`` and ``g`` are Pinocchio's own arrays: valid until the next pass over the same
+    ``robot.data`` (copy what must outlive it).
+    """
+    model, data = robot.model, robot.data
+    pin.computeAllTerms(model, data, q, dq)
+    if robot.task == "joint":
+        x, Jq = q, _eye(robot.n)
+    else:
+        m = robot.task_dim
+        Jq = pin.getFrameJacobian(model, data, robot.ee_frame, pin.LOCAL_WORLD_ALIGNED)[:m]
+        x = pin.updateFramePlacement(model, data, robot.ee_frame).translation[:m]
+    return Dynamics(data.M, data.nle, data.g, x, Jq)
+
+
+def with_own_data(robot: Robot) -> Robot:
+    """The same robot with scratch data of its own (two passes per tick on one model must not
+    share it: the arrays of :func:`dynamics` are Pinocchio's own)."""
+    return Robot(robot.name, robot.model, robot.model.createData(), robot.D, robot.ee_frame, robot.task, robot.urdf)
 
 
 def integrate(robot: Robot, q: np.ndarray, v_dt: np.ndarray) -> np.ndarray:

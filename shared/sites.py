@@ -20,10 +20,8 @@ import numpy as np
 
 from teleop_lab.shared import robots
 from teleop_lab.shared.blocks.environment import Wall
-from teleop_lab.shared.blocks.law import Remote, SlaveOutput
-from teleop_lab.shared.blocks.limits import limit_torque
 from teleop_lab.shared.blocks.operator import Operator
-from teleop_lab.shared.blocks.plant import Plant
+from teleop_lab.shared.blocks.plant import Plant, PlantState
 from teleop_lab.shared.blocks.sensors import Encoder, ForceSensor
 from teleop_lab.shared.config import parse_object
 from teleop_lab.shared.factory import (
@@ -41,6 +39,18 @@ from teleop_lab.shared.factory import (
 from teleop_lab.shared.messages import MasterState, OperatorCommand, SlaveState, SlaveTruth
 from teleop_lab.shared.scenario import Scenario, ScenarioError
 from teleop_lab.shared.seeds import stream_seed
+from teleop_lab.shared.site_step import (
+    MASTER_FIELDS,
+    SENSE_FIELDS,
+    SLAVE_FIELDS,
+    master_tick,
+    slave_act,
+    slave_sense,
+    views,
+)
+
+# An empty vector the compiled steps may take (writable: numba compiles read-only arrays apart).
+_NONE = np.zeros(0)
 
 # --- the master site -----------------------------------------------------------------------------
 
@@ -61,7 +71,9 @@ class MasterSite:
         self.x = self.plant.initial_state(np.asarray(cfg.robot.q0) if cfg.robot.q0 else None)
         self.seq = 0
         self._f_e_d = np.zeros(m)
-        self._remote: Remote | None = None
+        self._has_remote = False
+        # The newest slave message's q, dq̂, f_e, w, e_in, as the compiled step takes them.
+        self._remote: tuple[np.ndarray, ...] = (_NONE, _NONE, self._f_e_d, _NONE, _NONE)
         self._echo: tuple[int, float] = (-1, math.nan)
 
     def receive(self, t: float, msg: SlaveState) -> bool:
@@ -69,8 +81,9 @@ class MasterSite:
         if msg.seq <= self._echo[0]:
             return False
         self._f_e_d = np.asarray(msg.f_e, float)
-        self._remote = Remote(np.asarray(msg.q, float), np.asarray(msg.dq_hat, float), self._f_e_d,
-                              np.asarray(msg.w, float), np.asarray(msg.e_in, float))
+        self._remote = (np.asarray(msg.q, float), np.asarray(msg.dq_hat, float), self._f_e_d,
+                        np.asarray(msg.w, float), np.asarray(msg.e_in, float))
+        self._has_remote = True
         self._echo = (msg.seq, msg.t_send)
         return True
 
@@ -114,16 +127,21 @@ class MasterSite:
         self.operator = Operator(dataclasses.replace(self.operator.params, **changes), self.robot.task_dim)
 
     def step(self, t: float) -> MasterState:
-        r, x = self.robot, self.x
-        x_task, Jq = robots.kinematics(r, x.q)
-        f_h = self.operator.force(t, x_task, Jq @ x.dq)
-        self.xc, cmd = self.controller.step(self.xc, x.q, x.dq, x.ddq, f_h, Jq, self._remote)
+        """One tick at site time ``t``: one Pinocchio pass, the operator, then the law and the
+        plant in one compiled call (:func:`shared.site_step.master_tick`)."""
+        x, law, r = self.x, self.controller, self.robot
+        d = robots.dynamics(r, x.q, x.dq)
+        f_h = np.asarray(self.operator.force(t, d.x, d.J @ x.dq), float)
+        out = master_tick(law.code, law.G, law.c, self.scenario.dt, self.xc, x.q, x.dq, x.ddq, f_h, d.M, d.nle, r.D,
+                          d.g, d.J, self._has_remote, *self._remote)
+        u, tau_h, tau_f, ddq_ref, tau_port, f_fb, w, e_in, e_out, q1, dq1, ddq1 = views(
+            out, MASTER_FIELDS, r.n, r.task_dim)
         msg = MasterState(
-            seq=self.seq, t_send=t, q=x.q, dq=x.dq, ddq=cmd.ddq_ref, tau_h=cmd.tau_h, tau_f=cmd.tau_f,
-            f_h=f_h, f_e_echo=self._f_e_d, u=cmd.u, echo_seq=self._echo[0], echo_t_send=self._echo[1],
-            w=cmd.w, e_in=cmd.e_in, e_out=cmd.e_out, tau_port=cmd.tau_port, f_fb=cmd.f_fb,
+            seq=self.seq, t_send=t, q=x.q, dq=x.dq, ddq=ddq_ref, tau_h=tau_h, tau_f=tau_f,
+            f_h=f_h, f_e_echo=self._f_e_d, u=u, echo_seq=self._echo[0], echo_t_send=self._echo[1],
+            w=w, e_in=e_in, e_out=e_out, tau_port=tau_port, f_fb=f_fb,
         )
-        self.x = self.plant.step(x, cmd.u, cmd.tau_h)
+        self.x = PlantState(q1, dq1, ddq1)
         self.seq += 1
         return msg
 
@@ -161,7 +179,10 @@ class SlaveSite:
         self.scenario = scenario
         cfg, dt = scenario.slave, scenario.dt
         self.nominal = make_robot(cfg.robot, "slave", base_dir(scenario))
-        self.robot = robots.scaled(self.nominal, 1.0 + cfg.mass_mismatch) if cfg.mass_mismatch else self.nominal
+        # The plant's true model and the controller's nominal one each get their own scratch data:
+        # both are evaluated every tick, at different states.
+        self.robot = (robots.scaled(self.nominal, 1.0 + cfg.mass_mismatch) if cfg.mass_mismatch
+                      else robots.with_own_data(self.nominal))
         n, m = self.robot.n, self.robot.task_dim
         self.controller = make_slave_law(scenario, self.nominal)
         self.plant = Plant(self.robot, dt)
@@ -176,10 +197,13 @@ class SlaveSite:
         self.tau_max = vector(cfg.torque_limit, n, "slave.torque_limit")
         self.v_max = vector(cfg.velocity_limit, n, "slave.velocity_limit")
         self.K_v = self.tau_max / (0.1 * self.v_max)  # full braking torque at 10 % over the limit
+        self._limits = np.stack([self.v_max, self.K_v, self.tau_max])
+        self._hold_c = np.array([cfg.hold_stiffness, cfg.hold_damping], float)
         self.x = self.plant.initial_state(np.asarray(cfg.robot.q0) if cfg.robot.q0 else None)
         y0 = self.encoder.measure(self.x.q)
-        self.xe = self.estimator.initial_state(y0)
-        self.xb = self.baseline.initial_state(y0)
+        #: The estimator's and the baseline's states, each stacked in one array (observer.estimate).
+        self.xe = self.estimator.stacked(self.estimator.initial_state(y0))
+        self.xb = self.baseline.stacked(self.baseline.initial_state(y0))
         self.xc = self.controller.initial_state(y0)
         self.seq = 0
         self.counters = SlaveCounters()
@@ -187,19 +211,17 @@ class SlaveSite:
         self._q_hold = self.x.q.copy()
         self._resume_t = -math.inf
         self._ref: MasterState | None = None
+        # The accepted master message's q, dq, ddq, f_e_echo, w, e_in, tau_h, tau_f as arrays.
+        self._r: tuple[np.ndarray, ...] = ()
         self._last_rx = -math.inf
         self._q_cmd: np.ndarray | None = None  # the rate-limited reference actually tracked
-        self._y_prev = y0  # the last encoder reading: the braking's velocity (below)
+        self._y_prev = y0  # the last encoder reading: the braking's velocity (site_step.slave_act)
         self._resync: tuple[int, float] | None = None  # (seq, first arrival) of a run refused as stale
-        self._zero_n = np.zeros(n)
-        self._out = SlaveOutput(self._zero_n, self._q_hold, self._zero_n, self._zero_n, self._zero_n)
+        zero = np.zeros(n)
+        # What the law last reported (Ω, w, e_in, e_out): a hold keeps it.
+        self._last: tuple[np.ndarray, ...] = (zero, _NONE, _NONE, _NONE)
         #: The ground truth of the last :meth:`step` (its evaluation output; None before the first).
         self.truth: SlaveTruth | None = None
-
-    def _hold_torque(self, y: np.ndarray, dq: np.ndarray) -> np.ndarray:
-        # A spring to where the slave stopped, damping, and the nominal bias torque.
-        cfg = self.scenario.slave
-        return robots.h(self.nominal, y, dq) + cfg.hold_stiffness * (self._q_hold - y) - cfg.hold_damping * dq
 
     def receive(self, t: float, msg: MasterState) -> bool:
         """Take a master message received at local time ``t``.
@@ -233,6 +255,8 @@ class SlaveSite:
                 self.counters.jumps += 1
                 return False
         self._ref, self._last_rx, self._resync = msg, t, None
+        self._r = tuple(np.asarray(v, float) for v in (msg.q, msg.dq, msg.ddq, msg.f_e_echo, msg.w, msg.e_in,
+                                                      msg.tau_h, msg.tau_f))
         self.counters.accepted += 1
         return True
 
@@ -266,19 +290,27 @@ class SlaveSite:
         self.scenario, self.wall = merged, wall
         if "observer" in changes:
             self.estimator = make_estimator(merged, estimator_kind(merged), self.robot.n)
-            self.xe = self.estimator.initial_state(self.encoder.measure(self.x.q))
+            self.xe = self.estimator.stacked(self.estimator.initial_state(self.encoder.measure(self.x.q)))
         return self
 
     def step(self, t: float) -> SlaveState:
         """One tick at site time ``t``: the message a real slave would publish; the simulator's
-        truth of the same tick is left in :attr:`truth`."""
-        r, x, cfg = self.robot, self.x, self.scenario.slave
-        x_task, Jq = robots.kinematics(r, x.q)
-        f_e_true = self.wall.force(x_task, Jq, x.dq)
-        y = self.encoder.measure(x.q)
-        f_e = self.force_sensor.measure(f_e_true)
-        self.xe, est = self.estimator.step(self.xe, y)
-        self.xb, base = self.baseline.step(self.xb, y)
+        truth of the same tick is left in :attr:`truth`.
+
+        Two Pinocchio passes (the true model at the true state, for the wall and the plant; the
+        nominal model at the measured position and estimated velocity, for the law and the hold)
+        and two compiled calls (:func:`shared.site_step.slave_sense`, then
+        :func:`shared.site_step.slave_act`); between them only the watchdog's bookkeeping.
+        """
+        x, cfg, law, est, r = self.x, self.scenario.slave, self.controller, self.estimator, self.robot
+        n, m = r.n, r.task_dim
+        d = robots.dynamics(r, x.q, x.dq)
+        wall = self.wall
+        sensed = slave_sense(x.q, x.dq, d.x, d.J, self.encoder.noise(), self.encoder.resolution,
+                             self.force_sensor.noise(), wall.n, wall.coefficients, est.code, est.coefficients, self.xe,
+                             self.baseline.coefficients, self.xb)
+        y, f_e_true, f_e, dq_hat, ddq_hat, dq_fd, converged = views(sensed, SENSE_FIELDS, n, m, header=False)
+        dn = robots.dynamics(self.nominal, y, dq_hat)
 
         ref = self._ref
         lost = ref is None or t - self._last_rx > cfg.watchdog_s
@@ -287,52 +319,36 @@ class SlaveSite:
             self.counters.holds += 1
         elif not lost and self.hold:
             self.hold, self._resume_t = False, t
-            self.xc = self.controller.restart(self.xc, y)
+            self.xc = law.restart(self.xc, y)
         if self.hold:
-            # The law does not run; what it last reported (energies, waves) is kept, the torque
-            # and the port torque are the hold's.
-            u = self._hold_torque(y, est.dq)
-            out = self._out._replace(u=u, q_ref=self._q_hold, tau_port=self._zero_n, I_e=self._zero_n)
+            rm = self._r or (_NONE,) * 8
+            q_cmd = self._q_cmd if self._q_cmd is not None else y.copy()
         else:
-            assert ref is not None
-            # Maximum commanded velocity: the tracked reference moves towards the master's at most
-            # v_max·dt per tick, starting after a hold from where the slave stopped.
-            q_m, dq_m, ddq_m = np.asarray(ref.q, float), np.asarray(ref.dq, float), np.asarray(ref.ddq, float)
+            rm = self._r
             if self._q_cmd is None or self._resume_t == t:
-                self._q_cmd = y.copy() if self._resume_t == t else q_m.copy()
-            lim = self.v_max * self.scenario.dt
-            step = np.clip(q_m - self._q_cmd, -lim, lim)
-            if np.any(np.abs(q_m - self._q_cmd) > lim):
-                dq_m, ddq_m = step / self.scenario.dt, np.zeros_like(ddq_m)
-            self._q_cmd = self._q_cmd + step
-            remote = Remote(self._q_cmd, dq_m, np.asarray(ref.f_e_echo), np.asarray(ref.w),
-                            np.asarray(ref.e_in), ddq_m, np.asarray(ref.tau_h), np.asarray(ref.tau_f))
-            self.xc, out = self.controller.step(self.xc, y, est.dq, est.ddq, f_e, remote)
-            u = out.u
-            blend = (t - self._resume_t) / self.RESUME_S
-            if blend < 1.0:
-                u = blend * u + (1.0 - blend) * self._hold_torque(y, est.dq)
-        self._out = out
-        # The safety every law gets: braking above the velocity limit, then the torque limit. The
-        # braking judges the encoder's own backward difference, not the estimator's velocity: an
-        # observer tuned for a motion bound lags a motion beyond it (a jump of the reference at full
-        # torque), and the limit must hold whatever the estimator does; at the limit (20 rad/s)
-        # the difference's quantisation error (Δ / Ts = 0.05 rad/s on 17 bits) does not matter.
-        dq_meas = (y - self._y_prev) / self.scenario.dt
+                # After a hold the tracked reference starts from where the slave stands.
+                self._q_cmd = y.copy() if self._resume_t == t else rm[0].copy()
+            q_cmd = self._q_cmd
+        blend = (t - self._resume_t) / self.RESUME_S
+        out = slave_act(law.code, law.G, law.c, self.scenario.dt, self.xc, self.hold, blend, y, dq_hat, ddq_hat, f_e,
+                        dn.M, dn.nle, self.nominal.D, dn.g, dn.J, *rm, q_cmd, self._hold_c, self._q_hold, *self._last,
+                        self._y_prev, self._limits, d.M, d.nle, r.D, d.J, f_e_true, x.q, x.dq)
+        u, q_ref, tau_port, I_e, Omega, w, e_in, e_out, q1, dq1, ddq1 = views(out, SLAVE_FIELDS, n, m)
+        self._last = (Omega, w, e_in, e_out)
         self._y_prev = y
-        u = limit_torque(u, dq_meas, self.v_max, self.K_v, self.tau_max)
+        converged = bool(converged[0])
 
         msg = SlaveState(
-            seq=self.seq, t_send=t, q=y, f_e=f_e, hold=self.hold, q_ref=out.q_ref, dq_hat=est.dq,
-            ddq_hat=est.ddq, dq_fd=base.dq, u=u, I_e=out.I_e, Omega=out.Omega,
-            observer_converged=est.converged,
+            seq=self.seq, t_send=t, q=y, f_e=f_e, hold=self.hold, q_ref=q_ref, dq_hat=dq_hat,
+            ddq_hat=ddq_hat, dq_fd=dq_fd, u=u, I_e=I_e, Omega=Omega,
+            observer_converged=converged,
             echo_seq=ref.seq if ref is not None else -1,
             echo_t_send=ref.t_send if ref is not None else math.nan,
-            w=out.w, e_in=out.e_in, e_out=out.e_out, tau_port=out.tau_port,
+            w=w, e_in=e_in, e_out=e_out, tau_port=tau_port,
         )
         # The simulator's truth, kept off the message a real slave would send (an output of its own).
         self.truth = SlaveTruth(seq=self.seq, t_send=t, q=x.q, dq=x.dq, ddq=x.ddq, f_e=f_e_true)
-        self.x = self.plant.step(x, u, -(Jq.T @ f_e_true))
+        self.x = PlantState(q1, dq1, ddq1)
         self.seq += 1
         return msg
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from teleop_lab.shared.constraints import NonNeg
 
@@ -44,15 +45,36 @@ class Wall:
             raise ValueError("wall.normal = 0: must be a non-zero direction")
         self.params = params
         self.n = n / norm
-        self._zero = np.zeros(task_dim)
+        #: ``(enabled, position, stiffness, damping)`` as floats, for :func:`wall_force`.
+        self.coefficients = np.array([float(params.enabled), params.position, params.stiffness, params.damping])
 
     def force(self, x: np.ndarray, J: np.ndarray, dq: np.ndarray) -> np.ndarray:
         """Contact force at task position ``x``, task velocity ``J q̇`` (computed only in contact)."""
-        p = self.params
-        if not p.enabled:
-            return self._zero
-        depth = float(self.n @ x) - p.position
-        if depth <= 0.0:
-            return self._zero
-        push = p.stiffness * depth + p.damping * float(self.n @ (J @ dq))
-        return self.n * push if push > 0.0 else self._zero
+        return wall_force(self.n, self.coefficients, np.asarray(x, float), np.asarray(J, float), np.asarray(dq, float))
+
+
+@njit(cache=True)
+def wall_force(normal: np.ndarray, c: np.ndarray, x: np.ndarray, J: np.ndarray, dq: np.ndarray) -> np.ndarray:
+    """``f_e = n · max(0, k δ + b n·(J q̇))`` for ``δ = n·x − position > 0``, else 0
+    (``c = (enabled, position, k, b)``)."""
+    m = normal.shape[0]
+    f = np.zeros(m)
+    if c[0] == 0.0:
+        return f
+    depth = 0.0
+    for i in range(m):
+        depth += normal[i] * x[i]
+    depth -= c[1]
+    if depth <= 0.0:
+        return f
+    v = 0.0
+    for i in range(m):
+        acc = 0.0
+        for j in range(dq.shape[0]):
+            acc += J[i, j] * dq[j]
+        v += normal[i] * acc
+    push = c[2] * depth + c[3] * v
+    if push > 0.0:
+        for i in range(m):
+            f[i] = normal[i] * push
+    return f

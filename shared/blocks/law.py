@@ -1,11 +1,23 @@
 """The one interface every bilateral control law implements, at each site.
 
-A law is a pair of blocks, one per site, each with a typed state and a pure ``step``: the master
-block maps the master's state, the operator's force and the newest slave message to ``u_m``; the
-slave block maps the slave's measured position, estimated velocity/acceleration, measured contact
-force and the newest master message to ``u_s``. Neither knows the delay ``T``. The sites
-(:mod:`shared.sites`) own everything else: plants, sensors, the estimator, the slave's safety
-(watchdog hold, velocity braking, torque limit), which apply to every law alike.
+A law is a pair of blocks, one per site. Each block holds its gains as arrays (``G``, a stack of
+square matrices padded to one size, and ``c``, scalars and vectors) and its state as one array
+``X`` (a stack of joint vectors, possibly empty); its step is a compiled pure function of the
+module that defines it, with the signature all laws share, so that the compiled site step
+(:mod:`shared.site_step`) runs any of them by its ``code``:
+
+    master_step(G, c, dt, X, q, q̇, q̈, f_h, M, h, g, J, has_remote, q_r, q̇_r, f_e_r, w_r, e_in_r)
+        -> (X⁺, u, τ_h, τ_f, q̈_ref, τ_port, f_fb, w, e_in, e_out)                  (MASTER_OUT)
+    slave_step(G, c, dt, X, y, q̇, q̈, f_e, M, h, g, J, q_m, q̇_m, f_e_echo, w_m, e_in_m, q̈_m, τ_h, τ_f)
+        -> (X⁺, u, q_ref, τ_port, I_e, Ω, w, e_in, e_out)                           (SLAVE_OUT)
+
+``M, h, g, J`` are the site's one Pinocchio pass (:func:`shared.robots.dynamics`): the master's at
+its own state, the slave's on its nominal model at the measured position and estimated velocity.
+The master block maps the master's state, the operator's force and the newest slave message to
+``u_m``; the slave block maps the slave's measured position, estimated velocity/acceleration,
+measured contact force and the newest master message to ``u_s``. Neither knows the delay ``T``.
+The sites (:mod:`shared.sites`) own everything else: plants, sensors, the estimator, the slave's
+safety (watchdog hold, velocity braking, torque limit), which apply to every law alike.
 
 ``tau_port`` is the torque the law's coupling to the remote side applies to its robot; the
 evaluation integrates ``−τ_port · q̇`` at both ports into the energy of the two-port between
@@ -14,97 +26,51 @@ the robots (Ryu & Hannaford's passivity observer, offline): a passive channel ke
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple, Protocol
+from collections.abc import Sequence
+from typing import Any, Protocol
 
 import numpy as np
 
 EMPTY = np.zeros(0)
+EMPTY.flags.writeable = False
+
+#: What a master step returns (for the reader: numba does not read annotations).
+MASTER_OUT = Any
+#: What a slave step returns.
+SLAVE_OUT = Any
 
 
-class Remote(NamedTuple):
-    """What a site has received from the other one (all delayed by the unknown ``T``).
-
-    Attributes:
-        q, dq: The remote robot's position and velocity (the slave sends its estimate).
-        f_e: The slave's measured contact force (task space) as last received.
-        w: The remote wave variable (empty if the remote law sends none).
-        e_in: The remote port's input energy per joint (empty if none).
-        ddq, tau_h, tau_f: Master only: acceleration, ``J^T f_h``, ``J^T K_f f_e^d`` (eq. 9).
-    """
-
-    q: np.ndarray
-    dq: np.ndarray
-    f_e: np.ndarray
-    w: np.ndarray = EMPTY
-    e_in: np.ndarray = EMPTY
-    ddq: np.ndarray = EMPTY
-    tau_h: np.ndarray = EMPTY
-    tau_f: np.ndarray = EMPTY
-
-
-class MasterOutput(NamedTuple):
-    """One master tick: torque and what goes into the master's message."""
-
-    u: np.ndarray
-    tau_h: np.ndarray  # J^T f_h
-    tau_f: np.ndarray  # J^T K_f f_e^d
-    ddq_ref: np.ndarray  # the acceleration the law expects (eq. 5 for ismc; the plant's else)
-    tau_port: np.ndarray
-    f_fb: np.ndarray  # force reflected to the operator, task space
-    w: np.ndarray = EMPTY
-    e_in: np.ndarray = EMPTY
-    e_out: np.ndarray = EMPTY
-
-
-class SlaveOutput(NamedTuple):
-    """One slave tick: torque (before the site's limits) and what goes into the slave's message."""
-
-    u: np.ndarray
-    q_ref: np.ndarray  # the position the law steers the slave to
-    tau_port: np.ndarray
-    I_e: np.ndarray  # ismc's residual (eq. 7); zeros for the others
-    Omega: np.ndarray  # ismc's Ω (eq. 11); zeros for the others
-    w: np.ndarray = EMPTY
-    e_in: np.ndarray = EMPTY
-    e_out: np.ndarray = EMPTY
+def gain_stack(mats: Sequence[np.ndarray]) -> np.ndarray:
+    """Square gain matrices as one ``(k, d, d)`` array, each zero-padded to the largest size ``d``
+    (a law slices ``G[i, :n, :n]`` or ``G[i, :m, :m]``)."""
+    d = max((a.shape[0] for a in mats), default=0)
+    G = np.zeros((len(mats), d, d))
+    for i, a in enumerate(mats):
+        G[i, : a.shape[0], : a.shape[1]] = a
+    return G
 
 
 class MasterLaw(Protocol):
-    """Master block: ``step`` returns the next state and the output; the old state is untouched."""
+    """Master block: gains, code and its initial state (its step is its module's ``master_step``)."""
 
-    def initial_state(self) -> Any: ...
+    code: int
+    G: np.ndarray
+    c: np.ndarray
 
-    def step(self, x: Any, q: np.ndarray, dq: np.ndarray, ddq: np.ndarray, f_h: np.ndarray, J: np.ndarray,
-             remote: Remote | None) -> tuple[Any, MasterOutput]: ...
+    def initial_state(self) -> np.ndarray: ...
 
 
 class SlaveLaw(Protocol):
-    """Slave block: ``dq``/``ddq`` are the estimator's, never the simulator's.
+    """Slave block: ``dq``/``ddq`` of its step are the estimator's, never the simulator's.
 
     ``restart`` gives the state to resume with after a watchdog hold (the site calls it when
     master messages return): a law chooses what survives the hold.
     """
 
-    def initial_state(self, y: np.ndarray) -> Any: ...
+    code: int
+    G: np.ndarray
+    c: np.ndarray
 
-    def restart(self, x: Any, y: np.ndarray) -> Any: ...
+    def initial_state(self, y: np.ndarray) -> np.ndarray: ...
 
-    def step(self, x: Any, y: np.ndarray, dq: np.ndarray, ddq: np.ndarray, f_e: np.ndarray,
-             remote: Remote) -> tuple[Any, SlaveOutput]: ...
-
-
-def task_force(J: np.ndarray, tau: np.ndarray) -> np.ndarray:
-    """The task-space force ``f`` with ``J^T f = τ`` (least squares away from singularities)."""
-    if J.shape[0] == J.shape[1]:
-        try:
-            return np.linalg.solve(J.T, tau)
-        except np.linalg.LinAlgError:
-            pass
-    return np.linalg.lstsq(J.T, tau, rcond=None)[0]
-
-
-def gravity(robot: Any, q: np.ndarray) -> np.ndarray:
-    """``g(q)`` of eq. 1–2 (zero for the paper's horizontal robots; not for a URDF arm)."""
-    import pinocchio as pin
-
-    return pin.computeGeneralizedGravity(robot.model, robot.data, q).copy()
+    def restart(self, X: np.ndarray, y: np.ndarray) -> np.ndarray: ...

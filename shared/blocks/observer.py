@@ -228,8 +228,37 @@ def _st_kernel(xh: np.ndarray, xt: np.ndarray, y: np.ndarray, h: float, lam: np.
     return xh_new, xt_new, converged
 
 
+#: Estimator codes of :func:`estimate` (the compiled site step's estimator switch).
+SUPER_TWISTING, FINITE_DIFFERENCE = 0, 1
+
+
+@njit(cache=True)
+def estimate(kind: int, c: np.ndarray, X: np.ndarray, y: np.ndarray,
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, bool]:
+    """One sample of either estimator on its state stacked in one array, for the compiled site step.
+
+    ``SUPER_TWISTING``: ``X = [x̂1, x̂2, x̂3, x̃2, x̃3, θ̃]`` (6 × n), ``c`` as
+    :attr:`SuperTwistingObserver.coefficients`. ``FINITE_DIFFERENCE``: ``X = [y, v, a]`` (3 × n),
+    ``c = (keep, gain)``. Returns ``(X⁺, q̂, dq̂, ddq̂, converged)``; ``X`` is not touched.
+    """
+    n = y.shape[0]
+    if kind == SUPER_TWISTING:
+        xh, xt, converged = _st_kernel(X[0:3], X[3:6], y, c[0], c[1:4], c[4:7], c[7], c[8], c[9] != 0.0, c[10])
+        out = np.empty((6, n))
+        out[0:3], out[3:6] = xh, xt
+        if c[11] != 0.0:
+            return out, out[0], out[1], out[2], converged
+        return out, out[0], out[3], out[4], converged
+    yy, dq, ddq = _fd_kernel(X[0], X[1], X[2], y, c[0], c[1])
+    out = np.empty((3, n))
+    out[0], out[1], out[2] = yy, dq, ddq
+    return out, out[0], out[1], out[2], True
+
+
 class SuperTwistingObserver:
     """The super-twisting step-by-step observer (eqs. 41, 42, 45), over ``n`` joints."""
+
+    code = SUPER_TWISTING
 
     def __init__(self, params: SuperTwistingParams, n: int, dt: float) -> None:
         _check_n_dt(n, dt)
@@ -239,6 +268,13 @@ class SuperTwistingObserver:
         self._implicit = params.discretization in ("implicit", "implicit-cell")
         self._cell = params.cell if params.discretization == "implicit-cell" else 0.0
         self._hat = params.output == "hat"
+        #: ``(h, λ1..3, α1..3, ε1, ε2, implicit, cell, hat)`` for :func:`estimate`.
+        self.coefficients = np.array([self.dt, *self._lam, *self._alpha, self._eps1, self._eps2,
+                                      float(self._implicit), self._cell, float(self._hat)])
+
+    def stacked(self, x: SuperTwistingState) -> np.ndarray:
+        """``x`` as the one array :func:`estimate` steps."""
+        return np.concatenate([x.xhat, x.xtil])
 
     def initial_state(self, y0: np.ndarray) -> SuperTwistingState:
         """``x̂1 = y0``, everything else zero."""
@@ -290,12 +326,20 @@ class FiniteDifferenceState:
 class FiniteDifferenceEstimator:
     """``v = LPF((y_k - y_{k-1}) / dt)``, ``a = LPF((v_k - v_{k-1}) / dt)``."""
 
+    code = FINITE_DIFFERENCE
+
     def __init__(self, params: FiniteDifferenceParams, n: int, dt: float) -> None:
         _check_n_dt(n, dt)
         self.params, self.n, self.dt = params, n, float(dt)
         # Exact discretisation of 1/(τs + 1) for a piecewise-constant input: pole e^{-dt/τ}.
         beta = 1.0 - math.exp(-2.0 * math.pi * params.cutoff_hz * self.dt)
         self._keep, self._gain = 1.0 - beta, beta / self.dt
+        #: ``(keep, gain)`` for :func:`estimate`.
+        self.coefficients = np.array([self._keep, self._gain])
+
+    def stacked(self, x: FiniteDifferenceState) -> np.ndarray:
+        """``x`` as the one array :func:`estimate` steps."""
+        return np.stack([x.y, x.dq, x.ddq])
 
     def initial_state(self, y0: np.ndarray) -> FiniteDifferenceState:
         """At rest at ``y0``."""

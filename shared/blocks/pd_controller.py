@@ -31,8 +31,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from teleop_lab.shared.blocks.law import MasterOutput, Remote, SlaveOutput, gravity, task_force
-from teleop_lab.shared.blocks.smallmat import mv
+from teleop_lab.shared.blocks.law import MASTER_OUT, SLAVE_OUT, gain_stack
+from teleop_lab.shared.blocks.smallmat import mtv, mv, task_force
 from teleop_lab.shared.robots import Robot
 
 
@@ -76,39 +76,56 @@ def _pd_kernel(K: np.ndarray, B: np.ndarray, K_home: np.ndarray, q: np.ndarray, 
     return u, tau_port
 
 
+CODE = 1
+
+
 class PDMaster:
-    """Master side of P+d: stateless."""
+    """Master side of P+d: stateless. ``G = (K, B_m, K̄_m)``."""
+
+    code = CODE
 
     def __init__(self, robot: Robot, params: PDParams) -> None:
         self.robot, self.params = robot, params
+        self.G = gain_stack([params.K, params.B_m, params.K_home])
+        self.c = np.zeros(0)
 
-    def initial_state(self) -> None:
-        return None
+    def initial_state(self) -> np.ndarray:
+        return np.zeros((0, self.robot.n))
 
-    def step(self, x: None, q: np.ndarray, dq: np.ndarray, ddq: np.ndarray, f_h: np.ndarray, J: np.ndarray,
-             remote: Remote | None) -> tuple[None, MasterOutput]:
-        p = self.params
-        q_s = remote.q if remote is not None else q
-        u, tau_port = _pd_kernel(p.K, p.B_m, p.K_home, q, dq, q_s, gravity(self.robot, q), remote is not None)
-        return None, MasterOutput(u, J.T @ f_h, np.zeros(q.shape[0]), ddq, tau_port, task_force(J, tau_port))
+
+@njit(cache=True)
+def master_step(G: np.ndarray, c: np.ndarray, dt: float, X: np.ndarray, q: np.ndarray, dq: np.ndarray,
+                ddq: np.ndarray, f_h: np.ndarray, M: np.ndarray, h: np.ndarray, g: np.ndarray, J: np.ndarray,
+                has_remote: bool, r_q: np.ndarray, r_dq: np.ndarray, r_f_e: np.ndarray, r_w: np.ndarray,
+                r_e_in: np.ndarray) -> MASTER_OUT:
+    q_s = r_q if has_remote else q
+    u, tau_port = _pd_kernel(G[0], G[1], G[2], q, dq, q_s, g, has_remote)
+    return (X, u, mtv(J, f_h), np.zeros(q.shape[0]), ddq.copy(), tau_port, task_force(J, tau_port), np.zeros(0),
+            np.zeros(0), np.zeros(0))
 
 
 class PDSlave:
-    """Slave side of P+d: stateless."""
+    """Slave side of P+d: stateless. ``G = (K, B_s, 0)``."""
+
+    code = CODE
 
     def __init__(self, robot: Robot, params: PDParams) -> None:
         self.robot, self.params = robot, params
-        self._zero_home = np.zeros_like(params.K)
+        self.G = gain_stack([params.K, params.B_s, np.zeros_like(params.K)])
+        self.c = np.zeros(0)
 
-    def initial_state(self, y: np.ndarray) -> None:
-        return None
+    def initial_state(self, y: np.ndarray) -> np.ndarray:
+        return np.zeros((0, self.robot.n))
 
-    def restart(self, x: None, y: np.ndarray) -> None:
-        return None
+    def restart(self, X: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return X
 
-    def step(self, x: None, y: np.ndarray, dq: np.ndarray, ddq: np.ndarray, f_e: np.ndarray,
-             remote: Remote) -> tuple[None, SlaveOutput]:
-        p = self.params
-        u, tau_port = _pd_kernel(p.K, p.B_s, self._zero_home, y, dq, remote.q, gravity(self.robot, y), True)
-        zero = np.zeros(y.shape[0])
-        return None, SlaveOutput(u, np.asarray(remote.q, float), tau_port, zero, zero)
+
+@njit(cache=True)
+def slave_step(G: np.ndarray, c: np.ndarray, dt: float, X: np.ndarray, y: np.ndarray, dq: np.ndarray,
+               ddq: np.ndarray, f_e: np.ndarray, M: np.ndarray, h: np.ndarray, g: np.ndarray, J: np.ndarray,
+               r_q: np.ndarray, r_dq: np.ndarray, r_f_e: np.ndarray, r_w: np.ndarray, r_e_in: np.ndarray,
+               r_ddq: np.ndarray, r_tau_h: np.ndarray, r_tau_f: np.ndarray) -> SLAVE_OUT:
+    u, tau_port = _pd_kernel(G[0], G[1], G[2], y, dq, r_q, g, True)
+    n = y.shape[0]
+    return X, u, r_q.copy(), tau_port, np.zeros(n), np.zeros(n), np.zeros(0), np.zeros(0), np.zeros(0)

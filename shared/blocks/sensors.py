@@ -10,10 +10,12 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from teleop_lab.shared.constraints import NonNeg, NonNegInt
 
 _BLOCK = 4096
+_EMPTY = np.zeros(0)
 
 
 class _NoiseStream:
@@ -44,6 +46,15 @@ class EncoderParams:
     noise_std: NonNeg = 0.0
 
 
+@njit(cache=True)
+def encoder_reading(q: np.ndarray, noise: np.ndarray, resolution: float) -> np.ndarray:
+    """``y = Δ round((q + noise) / Δ)`` (``Δ = 0``: no quantisation); ``noise`` may be empty."""
+    y = q + noise if noise.shape[0] else q.copy()
+    if resolution:
+        y = np.round(y / resolution) * resolution
+    return y
+
+
 class Encoder:
     """Measured position ``y = Δ round((q + noise) / Δ)``, ``Δ = 2π / counts_per_rev``."""
 
@@ -52,11 +63,12 @@ class Encoder:
         self.resolution = 2 * math.pi / params.counts_per_rev if params.counts_per_rev else 0.0
         self._noise = _NoiseStream(params.noise_std, n, seed) if params.noise_std > 0 else None
 
+    def noise(self) -> np.ndarray:
+        """This tick's noise draw (empty for a noiseless encoder)."""
+        return self._noise.next() if self._noise else _EMPTY
+
     def measure(self, q: np.ndarray) -> np.ndarray:
-        y = q + self._noise.next() if self._noise else q
-        if self.resolution:
-            y = np.round(y / self.resolution) * self.resolution
-        return y
+        return encoder_reading(np.asarray(q, float), self.noise(), self.resolution)
 
 
 @dataclass(frozen=True)
@@ -72,5 +84,15 @@ class ForceSensor:
     def __init__(self, params: ForceSensorParams, m: int, seed: int) -> None:
         self._noise = _NoiseStream(params.noise_std, m, seed) if params.noise_std > 0 else None
 
+    def noise(self) -> np.ndarray:
+        """This tick's noise draw (empty for a noiseless sensor)."""
+        return self._noise.next() if self._noise else _EMPTY
+
     def measure(self, f: np.ndarray) -> np.ndarray:
-        return f + self._noise.next() if self._noise else f
+        return force_reading(np.asarray(f, float), self.noise())
+
+
+@njit(cache=True)
+def force_reading(f: np.ndarray, noise: np.ndarray) -> np.ndarray:
+    """``f + noise`` (``noise`` may be empty)."""
+    return f + noise if noise.shape[0] else f.copy()

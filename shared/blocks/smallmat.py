@@ -1,4 +1,4 @@
-"""Matrix-vector products for the compiled control steps.
+"""Matrix-vector products and small solves for the compiled control steps.
 
 Numba's ``@`` goes through SciPy's BLAS, which this project does not need otherwise; at n <= 7 a
 plain loop is as fast as BLAS and has no call overhead.
@@ -34,3 +34,65 @@ def mtv(A: np.ndarray, x: np.ndarray) -> np.ndarray:
             acc += A[i, j] * x[i]
         out[j] = acc
     return out
+
+
+@njit(cache=True)
+def solve(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, bool]:
+    """``A⁻¹ b`` by Gaussian elimination with partial pivoting (``A`` square, n <= 7: no LAPACK
+    call for numba to need). Returns ``(x, ok)``; ``ok`` is False for a (numerically) singular ``A``,
+    and ``x`` is then zero."""
+    n = A.shape[0]
+    a, x = A.astype(np.float64), b.astype(np.float64)
+    scale = 0.0
+    for i in range(n):
+        for j in range(n):
+            scale = max(scale, abs(a[i, j]))
+    for k in range(n):
+        p = k
+        for i in range(k + 1, n):
+            if abs(a[i, k]) > abs(a[p, k]):
+                p = i
+        if not abs(a[p, k]) > 1e-14 * scale:
+            return np.zeros(n), False
+        if p != k:
+            for j in range(n):
+                a[k, j], a[p, j] = a[p, j], a[k, j]
+            x[k], x[p] = x[p], x[k]
+        for i in range(k + 1, n):
+            f = a[i, k] / a[k, k]
+            for j in range(k, n):
+                a[i, j] -= f * a[k, j]
+            x[i] -= f * x[k]
+    for k in range(n - 1, -1, -1):
+        acc = x[k]
+        for j in range(k + 1, n):
+            acc -= a[k, j] * x[j]
+        x[k] = acc / a[k, k]
+    return x, True
+
+
+@njit(cache=True)
+def task_force(J: np.ndarray, tau: np.ndarray) -> np.ndarray:
+    """The task-space force ``f`` with ``J^T f = τ``: exact for a square non-singular ``J``, else
+    the least-squares solution of the damped normal equations ``(J Jᵀ + μ I) f = J τ`` (``μ`` a
+    1e-12 fraction of ``trace(J Jᵀ)``, which only matters at a singularity)."""
+    m, n = J.shape
+    if m == n:
+        f, ok = solve(J.T.copy(), tau)
+        if ok:
+            return f
+    JJt = np.zeros((m, m))
+    for i in range(m):
+        for k in range(m):
+            acc = 0.0
+            for j in range(n):
+                acc += J[i, j] * J[k, j]
+            JJt[i, k] = acc
+    mu = 0.0
+    for i in range(m):
+        mu += JJt[i, i]
+    mu = 1e-12 * mu if mu > 0.0 else 1e-300
+    for i in range(m):
+        JJt[i, i] += mu
+    f, _ = solve(JJt, mv(J, tau))
+    return f

@@ -38,8 +38,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from teleop_lab.shared.blocks.law import MasterOutput, Remote, SlaveOutput, gravity, task_force
-from teleop_lab.shared.blocks.smallmat import mv
+from teleop_lab.shared.blocks.law import MASTER_OUT, SLAVE_OUT, gain_stack
+from teleop_lab.shared.blocks.smallmat import mtv, mv, task_force
 from teleop_lab.shared.robots import Robot
 
 
@@ -94,35 +94,50 @@ def _coupling(K: np.ndarray, B: np.ndarray, q: np.ndarray, dq: np.ndarray, q_r: 
     return -mv(K, q - q_r) - mv(B, dq - dq_r)
 
 
+CODE = 3
+
+
+@njit(cache=True)
+def _port(G: np.ndarray, c: np.ndarray, dt: float, X: np.ndarray, q: np.ndarray, dq: np.ndarray, g: np.ndarray,
+          has_remote: bool, r_q: np.ndarray, r_dq: np.ndarray, r_e_in: np.ndarray,
+          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One port's tick: ``(X⁺ = (E_in, E_out), u, τ)`` (``G = (K, B, B_local, K_home)``)."""
+    n = q.shape[0]
+    X1 = X.copy()
+    if has_remote:
+        tau_c = _coupling(G[0], G[1], q, dq, r_q, r_dq)
+        E_ref = r_e_in if r_e_in.shape[0] else np.zeros(n)
+        tau, X1[0], X1[1] = passivity_controller(tau_c, dq, E_ref, X[0], X[1], dt, c[0] != 0.0)
+    else:
+        tau = np.zeros(n)
+    u = g + tau - mv(G[2], dq) - mv(G[3], q)
+    return X1, u, tau
+
+
 class _TDPASide:
+    code = CODE
+
     def __init__(self, robot: Robot, params: TDPAParams, dt: float) -> None:
         self.robot, self.params, self.dt = robot, params, dt
-        self._zero = np.zeros(robot.n)
-
-    def _tick(self, x: TDPAState, q: np.ndarray, dq: np.ndarray, remote: Remote | None,
-              ) -> tuple[TDPAState, np.ndarray, np.ndarray]:
-        p = self.params
-        if remote is None:
-            tau = self._zero
-            E_in, E_out = x.E_in, x.E_out
-        else:
-            tau_c = _coupling(p.K, p.B, q, dq, np.asarray(remote.q, float), np.asarray(remote.dq, float))
-            E_ref = np.asarray(remote.e_in, float) if len(remote.e_in) else self._zero
-            tau, E_in, E_out = passivity_controller(tau_c, dq, E_ref, x.E_in, x.E_out, self.dt, p.enabled)
-        u = gravity(self.robot, q) + tau - mv(p.B_local, dq) - mv(p.K_home, q)
-        return TDPAState(E_in, E_out), u, tau
+        self.G = gain_stack([params.K, params.B, params.B_local, params.K_home])
+        self.c = np.array([float(params.enabled)])
 
 
 class TDPAMaster(_TDPASide):
-    """Master port: energies start at zero."""
+    """Master port: energies ``X = (E_in, E_out)`` start at zero."""
 
-    def initial_state(self) -> TDPAState:
-        return TDPAState(self._zero.copy(), self._zero.copy())
+    def initial_state(self) -> np.ndarray:
+        return np.zeros((2, self.robot.n))
 
-    def step(self, x: TDPAState, q: np.ndarray, dq: np.ndarray, ddq: np.ndarray, f_h: np.ndarray, J: np.ndarray,
-             remote: Remote | None) -> tuple[TDPAState, MasterOutput]:
-        x, u, tau = self._tick(x, q, dq, remote)
-        return x, MasterOutput(u, J.T @ f_h, self._zero, ddq, tau, task_force(J, tau), e_in=x.E_in, e_out=x.E_out)
+
+@njit(cache=True)
+def master_step(G: np.ndarray, c: np.ndarray, dt: float, X: np.ndarray, q: np.ndarray, dq: np.ndarray,
+                ddq: np.ndarray, f_h: np.ndarray, M: np.ndarray, h: np.ndarray, g: np.ndarray, J: np.ndarray,
+                has_remote: bool, r_q: np.ndarray, r_dq: np.ndarray, r_f_e: np.ndarray, r_w: np.ndarray,
+                r_e_in: np.ndarray) -> MASTER_OUT:
+    X1, u, tau = _port(G, c, dt, X, q, dq, g, has_remote, r_q, r_dq, r_e_in)
+    return (X1, u, mtv(J, f_h), np.zeros(q.shape[0]), ddq.copy(), tau, task_force(J, tau), np.zeros(0),
+            X1[0].copy(), X1[1].copy())
 
 
 class TDPASlave(_TDPASide):
@@ -130,14 +145,18 @@ class TDPASlave(_TDPASide):
     stays the same channel's (zeroing ``E_out`` would let the slave give out again what it already
     has)."""
 
-    def initial_state(self, y: np.ndarray) -> TDPAState:
-        return TDPAState(self._zero.copy(), self._zero.copy())
+    def initial_state(self, y: np.ndarray) -> np.ndarray:
+        return np.zeros((2, self.robot.n))
 
-    def restart(self, x: TDPAState, y: np.ndarray) -> TDPAState:
-        return x
+    def restart(self, X: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return X
 
-    def step(self, x: TDPAState, y: np.ndarray, dq: np.ndarray, ddq: np.ndarray, f_e: np.ndarray,
-             remote: Remote) -> tuple[TDPAState, SlaveOutput]:
-        x, u, tau = self._tick(x, y, dq, remote)
-        return x, SlaveOutput(u, np.asarray(remote.q, float), tau, self._zero, self._zero,
-                              e_in=x.E_in, e_out=x.E_out)
+
+@njit(cache=True)
+def slave_step(G: np.ndarray, c: np.ndarray, dt: float, X: np.ndarray, y: np.ndarray, dq: np.ndarray,
+               ddq: np.ndarray, f_e: np.ndarray, M: np.ndarray, h: np.ndarray, g: np.ndarray, J: np.ndarray,
+               r_q: np.ndarray, r_dq: np.ndarray, r_f_e: np.ndarray, r_w: np.ndarray, r_e_in: np.ndarray,
+               r_ddq: np.ndarray, r_tau_h: np.ndarray, r_tau_f: np.ndarray) -> SLAVE_OUT:
+    X1, u, tau = _port(G, c, dt, X, y, dq, g, True, r_q, r_dq, r_e_in)
+    n = y.shape[0]
+    return X1, u, r_q.copy(), tau, np.zeros(n), np.zeros(n), np.zeros(0), X1[0].copy(), X1[1].copy()

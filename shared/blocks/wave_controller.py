@@ -31,7 +31,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from teleop_lab.shared.blocks.law import MasterOutput, Remote, SlaveOutput, gravity, task_force
+from teleop_lab.shared.blocks.law import MASTER_OUT, SLAVE_OUT
+from teleop_lab.shared.blocks.smallmat import mtv, task_force
 from teleop_lab.shared.robots import Robot
 
 
@@ -91,43 +92,66 @@ def _wave_slave_kernel(b: np.ndarray, K_s: np.ndarray, B_s: np.ndarray, dt: floa
     return u, F, v, x_sd
 
 
+CODE = 2
+
+
+def _vector_gains(p: WaveParams) -> np.ndarray:
+    # c = (b, K_s, B_s, K̄_m, B_home), n entries each.
+    return np.concatenate([p.b, p.K_s, p.B_s, p.K_home, p.B_home]).astype(float)
+
+
 class WaveMaster:
     """Master side: stateless (the waves' memory is the channel itself)."""
 
+    code = CODE
+
     def __init__(self, robot: Robot, params: WaveParams) -> None:
         self.robot, self.params = robot, params
-        self._zero = np.zeros(robot.n)
+        self.G = np.zeros((0, 0, 0))
+        self.c = _vector_gains(params)
 
-    def initial_state(self) -> None:
-        return None
+    def initial_state(self) -> np.ndarray:
+        return np.zeros((0, self.robot.n))
 
-    def step(self, x: None, q: np.ndarray, dq: np.ndarray, ddq: np.ndarray, f_h: np.ndarray, J: np.ndarray,
-             remote: Remote | None) -> tuple[None, MasterOutput]:
-        p = self.params
-        v_m = remote.w if remote is not None and len(remote.w) else self._zero
-        u, tau_port, w = _wave_master_kernel(p.b, p.K_home, p.B_home, q, dq, np.asarray(v_m, float),
-                                             gravity(self.robot, q))
-        return None, MasterOutput(u, J.T @ f_h, self._zero, ddq, tau_port, task_force(J, tau_port), w)
+
+@njit(cache=True)
+def master_step(G: np.ndarray, c: np.ndarray, dt: float, X: np.ndarray, q: np.ndarray, dq: np.ndarray,
+                ddq: np.ndarray, f_h: np.ndarray, M: np.ndarray, h: np.ndarray, g: np.ndarray, J: np.ndarray,
+                has_remote: bool, r_q: np.ndarray, r_dq: np.ndarray, r_f_e: np.ndarray, r_w: np.ndarray,
+                r_e_in: np.ndarray) -> MASTER_OUT:
+    n = q.shape[0]
+    v_m = r_w if has_remote and r_w.shape[0] else np.zeros(n)
+    u, tau_port, w = _wave_master_kernel(c[0:n], c[3 * n:4 * n], c[4 * n:5 * n], q, dq, v_m, g)
+    return (X, u, mtv(J, f_h), np.zeros(n), ddq.copy(), tau_port, task_force(J, tau_port), w, np.zeros(0),
+            np.zeros(0))
 
 
 class WaveSlave:
-    """Slave side: the state is the commanded position ``x_sd``."""
+    """Slave side: the state is the commanded position ``X = (x_sd,)``."""
+
+    code = CODE
 
     def __init__(self, robot: Robot, params: WaveParams, dt: float) -> None:
         self.robot, self.params, self.dt = robot, params, dt
-        self._zero = np.zeros(robot.n)
+        self.G = np.zeros((0, 0, 0))
+        self.c = _vector_gains(params)
 
-    def initial_state(self, y: np.ndarray) -> WaveSlaveState:
-        return WaveSlaveState(np.array(y, float))
+    def initial_state(self, y: np.ndarray) -> np.ndarray:
+        return np.array(y, float).reshape(1, -1)
 
-    def restart(self, x: WaveSlaveState, y: np.ndarray) -> WaveSlaveState:
+    def restart(self, X: np.ndarray, y: np.ndarray) -> np.ndarray:
         # After a hold the slave restarts from where it stands, not where the waves had left it.
-        return WaveSlaveState(np.array(y, float))
+        return np.array(y, float).reshape(1, -1)
 
-    def step(self, x: WaveSlaveState, y: np.ndarray, dq: np.ndarray, ddq: np.ndarray, f_e: np.ndarray,
-             remote: Remote) -> tuple[WaveSlaveState, SlaveOutput]:
-        p = self.params
-        u_s = remote.w if len(remote.w) else self._zero
-        u, F, v, x_sd = _wave_slave_kernel(p.b, p.K_s, p.B_s, self.dt, x.x_sd, y, dq, np.asarray(u_s, float),
-                                           gravity(self.robot, y))
-        return WaveSlaveState(x_sd), SlaveOutput(u, x_sd, F, self._zero, self._zero, v)
+
+@njit(cache=True)
+def slave_step(G: np.ndarray, c: np.ndarray, dt: float, X: np.ndarray, y: np.ndarray, dq: np.ndarray,
+               ddq: np.ndarray, f_e: np.ndarray, M: np.ndarray, h: np.ndarray, g: np.ndarray, J: np.ndarray,
+               r_q: np.ndarray, r_dq: np.ndarray, r_f_e: np.ndarray, r_w: np.ndarray, r_e_in: np.ndarray,
+               r_ddq: np.ndarray, r_tau_h: np.ndarray, r_tau_f: np.ndarray) -> SLAVE_OUT:
+    n = y.shape[0]
+    u_s = r_w if r_w.shape[0] else np.zeros(n)
+    u, F, v, x_sd = _wave_slave_kernel(c[0:n], c[n:2 * n], c[2 * n:3 * n], dt, X[0], y, dq, u_s, g)
+    X1 = np.empty_like(X)
+    X1[0] = x_sd
+    return X1, u, x_sd, F, np.zeros(n), np.zeros(n), v, np.zeros(0), np.zeros(0)
