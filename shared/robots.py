@@ -12,6 +12,7 @@ URDF it is the end effector's ``(x, y, z)``.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,11 +46,11 @@ class Robot:
     task: TaskKind
     urdf: str | None = None
 
-    @property
+    @functools.cached_property
     def n(self) -> int:
         return self.model.nv
 
-    @property
+    @functools.cached_property
     def task_dim(self) -> int:
         return {"joint": self.model.nv, "planar": 2, "cartesian": 3}[self.task]
 

@@ -91,19 +91,39 @@ SLAVE_FIELDS = (("u", "n"), ("q_ref", "n"), ("tau_port", "n"), ("I_e", "n"), ("O
                 ("e_in", "e"), ("e_out", "e"), ("q", "n"), ("dq", "n"), ("ddq", "n"))
 
 
-def views(out: np.ndarray, fields: tuple[tuple[str, str], ...], n: int, m: int, header: bool = True,
-          ) -> list[np.ndarray]:
-    """The fields of one output array as views (no copies), in ``fields`` order."""
-    sizes = {"n": n, "m": m, "1": 1, "w": 0, "e": 0}
-    at = 0
-    if header:
-        sizes["w"], sizes["e"], at = int(out[0]), int(out[1]), 2
-    parts = []
-    for _, size in fields:
-        k = sizes[size]
-        parts.append(out[at:at + k])
-        at += k
-    return parts
+class Layout:
+    """Where each field of a compiled step's output array lies, for one site (``n`` joints, ``m``
+    task axes); the slices are made once per size of the law's wave and energy vectors."""
+
+    def __init__(self, fields: tuple[tuple[str, str], ...], n: int, m: int, header: bool = True) -> None:
+        self.fields, self.n, self.m, self.header = fields, n, m, header
+        self._slices: dict[tuple[int, int], tuple[slice, ...]] = {}
+
+    def slices(self, w: int, e: int) -> tuple[slice, ...]:
+        key = (w, e)
+        got = self._slices.get(key)
+        if got is None:
+            sizes = {"n": self.n, "m": self.m, "1": 1, "w": w, "e": e}
+            at, parts = (2 if self.header else 0), []
+            for _, size in self.fields:
+                parts.append(slice(at, at + sizes[size]))
+                at += sizes[size]
+            got = self._slices[key] = tuple(parts)
+        return got
+
+    def views(self, out: np.ndarray) -> list[np.ndarray]:
+        """The fields of one output array as views (no copies), in ``fields`` order."""
+        cut = self.slices(int(out[0]), int(out[1])) if self.header else self.slices(0, 0)
+        return [out[s] for s in cut]
+
+
+@njit(cache=True)
+def jumped(q: np.ndarray, q_last: np.ndarray, v_max: np.ndarray, span: float) -> bool:
+    """True if some joint moved more than ``v_max · span`` between two master messages."""
+    for i in range(q.shape[0]):
+        if abs(q[i] - q_last[i]) > v_max[i] * span:
+            return True
+    return False
 
 
 @njit(cache=True)

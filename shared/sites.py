@@ -43,10 +43,11 @@ from teleop_lab.shared.site_step import (
     MASTER_FIELDS,
     SENSE_FIELDS,
     SLAVE_FIELDS,
+    Layout,
+    jumped,
     master_tick,
     slave_act,
     slave_sense,
-    views,
 )
 
 # An empty vector the compiled steps may take (writable: numba compiles read-only arrays apart).
@@ -75,6 +76,7 @@ class MasterSite:
         # The newest slave message's q, dq̂, f_e, w, e_in, as the compiled step takes them.
         self._remote: tuple[np.ndarray, ...] = (_NONE, _NONE, self._f_e_d, _NONE, _NONE)
         self._echo: tuple[int, float] = (-1, math.nan)
+        self._layout = Layout(MASTER_FIELDS, self.robot.n, m)
 
     def receive(self, t: float, msg: SlaveState) -> bool:
         """Take a slave message (the newest wins; older or repeated ones are ignored)."""
@@ -134,8 +136,7 @@ class MasterSite:
         f_h = np.asarray(self.operator.force(t, d.x, d.J @ x.dq), float)
         out = master_tick(law.code, law.G, law.c, self.scenario.dt, self.xc, x.q, x.dq, x.ddq, f_h, d.M, d.nle, r.D,
                           d.g, d.J, self._has_remote, *self._remote)
-        u, tau_h, tau_f, ddq_ref, tau_port, f_fb, w, e_in, e_out, q1, dq1, ddq1 = views(
-            out, MASTER_FIELDS, r.n, r.task_dim)
+        u, tau_h, tau_f, ddq_ref, tau_port, f_fb, w, e_in, e_out, q1, dq1, ddq1 = self._layout.views(out)
         msg = MasterState(
             seq=self.seq, t_send=t, q=x.q, dq=x.dq, ddq=ddq_ref, tau_h=tau_h, tau_f=tau_f,
             f_h=f_h, f_e_echo=self._f_e_d, u=u, echo_seq=self._echo[0], echo_t_send=self._echo[1],
@@ -220,6 +221,8 @@ class SlaveSite:
         zero = np.zeros(n)
         # What the law last reported (Ω, w, e_in, e_out): a hold keeps it.
         self._last: tuple[np.ndarray, ...] = (zero, _NONE, _NONE, _NONE)
+        self._sense_layout = Layout(SENSE_FIELDS, n, m, header=False)
+        self._act_layout = Layout(SLAVE_FIELDS, n, m)
         #: The ground truth of the last :meth:`step` (its evaluation output; None before the first).
         self.truth: SlaveTruth | None = None
 
@@ -251,7 +254,7 @@ class SlaveSite:
             if elapsed > (t - self._last_rx) + self.AHEAD_SLACK_S:
                 self.counters.ahead += 1
                 return False
-            if np.any(np.abs(np.asarray(msg.q, float) - np.asarray(ref.q, float)) > self.v_max * (elapsed + wd)):
+            if jumped(np.asarray(msg.q, float), self._r[0], self.v_max, elapsed + wd):
                 self.counters.jumps += 1
                 return False
         self._ref, self._last_rx, self._resync = msg, t, None
@@ -303,13 +306,12 @@ class SlaveSite:
         :func:`shared.site_step.slave_act`); between them only the watchdog's bookkeeping.
         """
         x, cfg, law, est, r = self.x, self.scenario.slave, self.controller, self.estimator, self.robot
-        n, m = r.n, r.task_dim
         d = robots.dynamics(r, x.q, x.dq)
         wall = self.wall
         sensed = slave_sense(x.q, x.dq, d.x, d.J, self.encoder.noise(), self.encoder.resolution,
                              self.force_sensor.noise(), wall.n, wall.coefficients, est.code, est.coefficients, self.xe,
                              self.baseline.coefficients, self.xb)
-        y, f_e_true, f_e, dq_hat, ddq_hat, dq_fd, converged = views(sensed, SENSE_FIELDS, n, m, header=False)
+        y, f_e_true, f_e, dq_hat, ddq_hat, dq_fd, converged = self._sense_layout.views(sensed)
         dn = robots.dynamics(self.nominal, y, dq_hat)
 
         ref = self._ref
@@ -333,7 +335,7 @@ class SlaveSite:
         out = slave_act(law.code, law.G, law.c, self.scenario.dt, self.xc, self.hold, blend, y, dq_hat, ddq_hat, f_e,
                         dn.M, dn.nle, self.nominal.D, dn.g, dn.J, *rm, q_cmd, self._hold_c, self._q_hold, *self._last,
                         self._y_prev, self._limits, d.M, d.nle, r.D, d.J, f_e_true, x.q, x.dq)
-        u, q_ref, tau_port, I_e, Omega, w, e_in, e_out, q1, dq1, ddq1 = views(out, SLAVE_FIELDS, n, m)
+        u, q_ref, tau_port, I_e, Omega, w, e_in, e_out, q1, dq1, ddq1 = self._act_layout.views(out)
         self._last = (Omega, w, e_in, e_out)
         self._y_prev = y
         converged = bool(converged[0])

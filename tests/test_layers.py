@@ -20,7 +20,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("base", ("shared", "shared.constraints", "shared.seeds", "shared.robots", "shared.messages", "shared.codec",
               "shared.config")),
     ("blocks", ("shared.blocks",)),
-    ("sites", ("shared.scenario", "shared.scenario_flags", "shared.factory", "shared.sites")),
+    ("sites", ("shared.scenario", "shared.scenario_flags", "shared.factory", "shared.site_step", "shared.sites")),
     ("loop", ("shared.loop", "shared.results")),
     ("analysis", ("shared.analysis",)),
     ("records", ("shared.record",)),

@@ -5,7 +5,7 @@ It plays the hardware: its state is what a real driver would hide behind an enco
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
@@ -15,8 +15,7 @@ from teleop_lab.shared.blocks.smallmat import solve
 from teleop_lab.shared.robots import Dynamics, Robot
 
 
-@dataclass(frozen=True, slots=True)
-class PlantState:
+class PlantState(NamedTuple):
     """Joint position, velocity, and the acceleration of the last step."""
 
     q: np.ndarray
