@@ -53,8 +53,7 @@ RUN set -eu; \
     as_teleop() { setpriv --reuid=teleop --regid=teleop --init-groups env HOME=/home/teleop "$@"; }; \
     as_teleop python3 -c "import pinocchio, zenoh, teleop_lab.shared.loop, teleop_lab.shared.transport.router, \
 teleop_lab.master_app.service, teleop_lab.slave_app.service, teleop_lab.netem.service, teleop_lab.web.app"; \
-    as_teleop python3 -c "from teleop_lab.shared.scenario import load; from teleop_lab.shared.loop import build; \
-sc = load('paper-2dof-sine'); loop = build(sc); [loop.step(k * sc.dt) for k in range(100)]" \
+    as_teleop python3 -c "from teleop_lab.shared.loop import warm_up; print('site steps compiled in %.0f s' % warm_up()[0])" \
     || echo "warm-up run failed: kernels will be compiled at first start"
 USER teleop
 WORKDIR /home/teleop

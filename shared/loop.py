@@ -6,11 +6,13 @@ Zenoh and the delay proxy in place of the :class:`shared.blocks.channel.DelayLin
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 from teleop_lab.shared.blocks.channel import ChannelParams, DelayLine, direction
 from teleop_lab.shared.messages import MasterState, SlaveState, SlaveTruth
-from teleop_lab.shared.scenario import Scenario, ScenarioError
+from teleop_lab.shared.scenario import Scenario, ScenarioError, load
+from teleop_lab.shared.site_step import master_tick, slave_act, slave_sense
 from teleop_lab.shared.sites import MasterSite, SlaveSite
 
 
@@ -54,3 +56,24 @@ def build(scenario: Scenario) -> Teleop:
     down = DelayLine[MasterState](direction(params, "down"))
     up = DelayLine[SlaveState](direction(params, "up"))
     return Teleop(master, slave, down, up)
+
+
+def warm_up() -> tuple[float, bool]:
+    """Run both sites' compiled steps once, so that no site's first tick has to compile them.
+
+    Numba caches what it compiles next to the sources (or under ``NUMBA_CACHE_DIR``): the first
+    run on a machine compiles the steps (about two minutes on a 2-core host), every later one
+    loads them in about a second. A service calls this before it starts its clock.
+
+    Returns:
+        ``(seconds, compiled)``: how long it took, and whether it compiled (no cache yet).
+    """
+    start = time.monotonic()
+    # Random operator, no delay: every compiled function of a tick runs (the operator's sum of
+    # sines, the slave's freshness checks on the second master message, law and hold).
+    scenario = load("paper-2dof-random", {"duration": 0.01, "channel.delay": 0.0})
+    loop = build(scenario)
+    for k in range(3):
+        loop.step(k * scenario.dt)
+    compiled = any(sum(f.stats.cache_misses.values()) for f in (master_tick, slave_sense, slave_act))
+    return time.monotonic() - start, compiled

@@ -208,6 +208,16 @@ def kinematics(robot: Robot, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 _EYES: dict[int, np.ndarray] = {}
+_TASK_EYES: dict[int, np.ndarray] = {}
+
+
+def _task_eye(n: int) -> np.ndarray:
+    # The joint task's J for the compiled steps: writable like every other J they are given (a
+    # read-only array is another type to numba, compiled apart); they never write to it.
+    eye = _TASK_EYES.get(n)
+    if eye is None:
+        eye = _TASK_EYES[n] = np.eye(n)
+    return eye
 
 
 def _eye(n: int) -> np.ndarray:
@@ -247,12 +257,14 @@ def dynamics(robot: Robot, q: np.ndarray, dq: np.ndarray) -> Dynamics:
     model, data = robot.model, robot.data
     pin.computeAllTerms(model, data, q, dq)
     if robot.task == "joint":
-        x, Jq = q, _eye(robot.n)
+        x, Jq = q, _task_eye(robot.n)
     else:
         m = robot.task_dim
         Jq = pin.getFrameJacobian(model, data, robot.ee_frame, pin.LOCAL_WORLD_ALIGNED)[:m]
         x = pin.updateFramePlacement(model, data, robot.ee_frame).translation[:m]
-    return Dynamics(data.M, data.nle, data.g, x, Jq)
+    # Pinocchio's M is column-major; M is symmetric, so its transpose is the same matrix in row-major
+    # order: every robot then hands the compiled steps arrays of one layout (one compilation).
+    return Dynamics(data.M.T, data.nle, data.g, x, Jq)
 
 
 def with_own_data(robot: Robot) -> Robot:

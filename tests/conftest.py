@@ -9,10 +9,18 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from teleop_lab.shared.loop import warm_up
 from tests.harness.web import two_sessions
 
 ROOT = Path(__file__).resolve().parents[1]
 ARTIFACTS = ROOT / "tests" / "artifacts"
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _compiled_site_steps() -> None:
+    # Compile (or load) the site steps once, before any test starts services: on a fresh clone each
+    # service would otherwise compile them itself, for minutes, while the test waits for it.
+    warm_up()
 
 
 @pytest.fixture

@@ -10,7 +10,7 @@ import numpy as np
 from numba import njit
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def mv(A: np.ndarray, x: np.ndarray) -> np.ndarray:
     """``A x``."""
     rows, cols = A.shape
@@ -23,7 +23,7 @@ def mv(A: np.ndarray, x: np.ndarray) -> np.ndarray:
     return out
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def mtv(A: np.ndarray, x: np.ndarray) -> np.ndarray:
     """``A^T x``."""
     rows, cols = A.shape

@@ -26,6 +26,7 @@ import msgspec
 import zenoh
 
 from teleop_lab.shared.analysis.series import Recorder
+from teleop_lab.shared.loop import warm_up
 from teleop_lab.shared.messages import MasterState, SlaveState, SlaveTruth
 from teleop_lab.shared.scenario import Scenario, ScenarioError, load
 from teleop_lab.shared.transport import live_metrics as live
@@ -181,6 +182,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     delay = scenario.channel.delay
+    # Compiled once here, not by the two sites at once (each would compile for minutes on a fresh
+    # machine and miss the start-up deadline); they then load the steps from the cache.
+    say("demo", "loading the compiled site steps (the first run on a machine compiles them, about 2 min)")
+    seconds, compiled = warm_up()
+    say("demo", f"site steps {'compiled (cached for the next start)' if compiled else 'loaded'} in {seconds:.1f} s")
     port = pick_port(args.port)
     endpoint = f"tcp/127.0.0.1:{port}"
     busy = f" (port {args.port} is busy)" if args.port and port != args.port else ""

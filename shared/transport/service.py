@@ -19,6 +19,7 @@ import msgspec
 import zenoh
 
 from teleop_lab.shared.codec import DecodeError, DropCounter, encode
+from teleop_lab.shared.loop import warm_up
 from teleop_lab.shared.scenario import Scenario, ScenarioError, load
 from teleop_lab.shared.scenario_flags import add_override_flags, overrides_from
 from teleop_lab.shared.transport.keys import Keys
@@ -222,6 +223,10 @@ def run_service(name: str, args: argparse.Namespace, setup: Callable[[ServiceCon
             stats_pub.put(encode_json({"loop": stats, "drops": ctx.drops.totals, "counters": ctx.counters,
                                        "info": ctx.info}))
 
+        log.info("%s: loading the compiled site step (the first run on a machine compiles it, about 2 min)", name)
+        seconds, compiled = warm_up()
+        log.info("%s: site step %s in %.1f s", name, "compiled (cached for the next start)" if compiled
+                 else "loaded from the cache", seconds)
         log.info("%s running: scenario %s, keys under %s/, %.0f Hz, %s clock", name, scenario.name, keys.prefix,
                  1.0 / scenario.dt, clock_kind)
         try:
