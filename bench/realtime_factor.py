@@ -1,7 +1,11 @@
 """How fast the in-process loop runs: realtime factor of ``paper-2dof-random`` and where a tick goes.
 
-Prints a markdown table and writes it to ``docs/bench-core.md``. Medians over repeats, measured
-in one run (these machines are noisy: compare ratios, not absolute figures across runs).
+Prints a markdown table and writes it to ``docs/bench-core.md``. Every figure is a median over
+repeats measured in this one run, and is also given as a ratio to one Pinocchio ``aba`` call
+measured in the same run (these machines are noisy: compare ratios, not absolute figures across
+runs). Where a tick's time goes is measured on the real loop: each compiled site step, Pinocchio
+pass and message constructor is wrapped with a timer while the loop runs, so the parts are the
+calls a tick really makes, with their real arguments.
 
     python bench/realtime_factor.py [--repeats 5] [--duration 10]
 """
@@ -11,7 +15,9 @@ from __future__ import annotations
 import argparse
 import statistics
 import sys
+import time
 import timeit
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -20,15 +26,66 @@ import pinocchio as pin
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.machine import describe  # noqa: E402
-from teleop_lab.shared import robots  # noqa: E402
+from teleop_lab.shared import robots, sites  # noqa: E402
 from teleop_lab.shared.experiment import run  # noqa: E402
-from teleop_lab.shared.loop import build  # noqa: E402
+from teleop_lab.shared.loop import build, warm_up  # noqa: E402
 from teleop_lab.shared.scenario import load  # noqa: E402
 
+AIM_RTF = 50.0  # issue 13: paper-2dof-random at >= 50x real time
+AIM_TICK_ABA = 25.0  # issue 13: a whole tick <= 25 aba calls
 
-def per_call_us(stmt: str, env: dict, repeats: int) -> float:
+# (label, module holding the name the sites call, name): wrapped with a timer while the loop runs.
+PARTS = [
+    ("Pinocchio passes (robots.dynamics, 3 a tick)", robots, "dynamics"),
+    ("compiled master step (site_step.master_tick)", sites, "master_tick"),
+    ("compiled slave sensing (site_step.slave_sense)", sites, "slave_sense"),
+    ("compiled slave law, safety, plant (site_step.slave_act)", sites, "slave_act"),
+    ("MasterState built", sites, "MasterState"),
+    ("SlaveState built", sites, "SlaveState"),
+]
+
+
+def aba_us(r: robots.Robot, q: np.ndarray, dq: np.ndarray, repeats: int) -> float:
+    env = {"pin": pin, "r": r, "q": q, "dq": dq}
     n = 2000
-    return statistics.median(timeit.repeat(stmt, globals=env, number=n, repeat=repeats)) / n * 1e6
+    return statistics.median(timeit.repeat("pin.aba(r.model, r.data, q, dq, dq)", globals=env, number=n,
+                                           repeat=repeats)) / n * 1e6
+
+
+def timed_parts(scenario_name: str, ticks: int) -> tuple[float, dict[str, float]]:
+    """Run ``ticks`` ticks with every part of :data:`PARTS` timed; returns µs per tick (whole, parts)."""
+    spent = {label: 0.0 for label, _, _ in PARTS}
+    originals = []
+
+    def wrap(label: str, f: Callable) -> Callable:
+        clock = time.perf_counter
+
+        def timed(*a: object, **kw: object) -> object:
+            t0 = clock()
+            out = f(*a, **kw)
+            spent[label] += clock() - t0
+            return out
+
+        return timed
+
+    for label, module, name in PARTS:
+        originals.append((module, name, getattr(module, name)))
+        setattr(module, name, wrap(label, getattr(module, name)))
+    try:
+        scenario = load(scenario_name, {"duration": ticks * 1e-3 + 1.0})
+        loop = build(scenario)
+        for k in range(200):
+            loop.step(k * scenario.dt)
+        for label in spent:
+            spent[label] = 0.0
+        t0 = time.perf_counter()
+        for k in range(200, 200 + ticks):
+            loop.step(k * scenario.dt)
+        whole = (time.perf_counter() - t0) / ticks * 1e6
+    finally:
+        for module, name, f in originals:
+            setattr(module, name, f)
+    return whole, {label: s / ticks * 1e6 for label, s in spent.items()}
 
 
 def main() -> int:
@@ -37,52 +94,58 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=10.0)
     args = ap.parse_args()
 
+    warm_up()
     scenario = load("paper-2dof-random", {"duration": args.duration})
-    run(scenario=load("paper-2dof-random", {"duration": 0.5}))  # compile the kernels first
+    run(scenario=load("paper-2dof-random", {"duration": 0.5}))
     rtf = [run(scenario=scenario).metrics["realtime_factor"] for _ in range(args.repeats)]
 
-    loop = build(scenario)
-    for k in range(2000):
+    loop = build(load("paper-2dof-random", {"duration": 1e3}))
+    for k in range(500):
         loop.step(k * scenario.dt)
-    r, x, sl, ms = loop.slave.robot, loop.slave.x, loop.slave, loop.master
-    y = sl.encoder.measure(x.q)
-    env = dict(pin=pin, robots=robots, r=r, x=x, sl=sl, ms=ms, loop=loop, y=y, t=2.0, np=np)
-    rows = [
-        ("whole tick (both sites, channel)", "loop.step(t)"),
-        ("master site step", "ms.step(t)"),
-        ("slave site step", "sl.step(t)"),
-        ("super-twisting observer step", "sl.estimator.step(sl.xe, y)"),
-        ("finite-difference step", "sl.baseline.step(sl.xb, y)"),
-        ("Pinocchio aba (the floor)", "pin.aba(r.model, r.data, x.q, x.dq, x.dq)"),
-        ("Pinocchio crba", "pin.crba(r.model, r.data, x.q)"),
-        ("Pinocchio nonLinearEffects", "pin.nonLinearEffects(r.model, r.data, x.q, x.dq)"),
-        ("Pinocchio frame Jacobian",
-         "pin.computeFrameJacobian(r.model, r.data, x.q, r.ee_frame, pin.LOCAL_WORLD_ALIGNED)"),
-        ("one small numpy op (a + b, n = 2)", "x.q + x.dq"),
-    ]
-    costs = [(label, per_call_us(stmt, env, args.repeats)) for label, stmt in rows]
-    tick = costs[0][1]
-    aba = costs[5][1]
+    r, x = loop.slave.robot, loop.slave.x
+    q, dq = x.q.copy(), x.dq.copy()
+    # Untimed ticks (the loop alone), then the same with the parts timed, alternated with aba.
+    ticks, abas, parts, k0 = [], [], [], 500
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        for k in range(k0, k0 + 3000):
+            loop.step(k * scenario.dt)
+        k0 += 3000
+        ticks.append((time.perf_counter() - t0) / 3000 * 1e6)
+        abas.append(aba_us(r, q, dq, 3))
+        parts.append(timed_parts("paper-2dof-random", 3000)[1])
+    tick, aba = statistics.median(ticks), statistics.median(abas)
+    part = {label: statistics.median(p[label] for p in parts) for label, _, _ in PARTS}
+    rest = tick - sum(part.values())
+    median_rtf = statistics.median(rtf)
 
     lines = [
         "# Core loop benchmark",
         "",
         f"Machine: {describe()}.",
         "",
-        f"`paper-2dof-random`, {args.duration:g} s simulated at 1 kHz, {args.repeats} runs: realtime factor "
-        f"median **{statistics.median(rtf):.1f}x** (min {min(rtf):.1f}, max {max(rtf):.1f}); aim: 50x.",
+        f"`paper-2dof-random`, {args.duration:g} s simulated at 1 kHz, {args.repeats} runs of `teleop experiment`'s "
+        f"loop: realtime factor median **{median_rtf:.1f}x** (min {min(rtf):.1f}, max {max(rtf):.1f}).",
         "",
-        "| part of a tick | median µs per call | × Pinocchio aba |",
+        "| part of a tick | median µs per tick | × Pinocchio aba |",
         "|---|---|---|",
+        f"| whole tick (both sites, channel) | {tick:.1f} | {tick / aba:.1f} |",
     ]
-    lines += [f"| {label} | {us:.2f} | {us / aba:.1f} |" for label, us in costs]
+    lines += [f"| {label} | {us:.1f} | {us / aba:.1f} |" for label, us in part.items()]
     lines += [
+        f"| the rest: Python between the calls (channel, receive, operator, output views) | {rest:.1f} | "
+        f"{rest / aba:.1f} |",
+        f"| one Pinocchio aba call (the reference) | {aba:.2f} | 1.0 |",
         "",
-        f"A tick costs {tick:.0f} µs, {tick / aba:.0f}x one `aba` call. It makes about 14 Pinocchio calls "
-        "(kinematics, M, h and aba on each site; the slave's nominal model again), three compiled numba "
-        "kernels (observer, baseline, controllers) and builds two messages; what is left is CPython's cost "
-        "per call and per small array, which no kernel removes while the blocks stay separate Python "
-        "objects talking in messages.",
+        "The parts are timed inside the running loop (a timer around each call adds about 0.2 µs a call), "
+        "the whole tick without timers.",
+        "",
+        f"- Realtime factor: aim ≥ {AIM_RTF:.0f}x; measured {median_rtf:.1f}x: "
+        + ("met." if median_rtf >= AIM_RTF else f"not met, short by a factor {AIM_RTF / median_rtf:.1f}."),
+        f"- Whole tick: aim ≤ {AIM_TICK_ABA:.0f} aba calls; measured {tick / aba:.1f}: "
+        + ("met." if tick / aba <= AIM_TICK_ABA else f"not met, by a factor {tick / aba / AIM_TICK_ABA:.1f}."),
+        f"- Largest part: {max(part, key=part.get)} ({max(part.values()) / tick:.0%} of a tick); the Python "
+        f"between the calls takes {rest / tick:.0%}.",
     ]
     text = "\n".join(lines) + "\n"
     print(text)

@@ -32,7 +32,13 @@ from teleop_lab.shared.codec import (
 )
 from teleop_lab.shared.messages import SCHEMA_VERSION, MasterState, OperatorCommand, SlaveState
 from teleop_lab.shared.transport.keys import Keys
-from teleop_lab.shared.transport.publish import LatestValue, PayloadQueue, declare_control_publisher, stats_publisher
+from teleop_lab.shared.transport.publish import (
+    LatestValue,
+    PayloadQueue,
+    TickQueue,
+    declare_control_publisher,
+    stats_publisher,
+)
 from teleop_lab.shared.transport.rtloop import LoopStats, RtLoop, percentiles
 from teleop_lab.shared.transport.service import SimClock
 from tests.harness.net import free_endpoint, wait_for, zconf
@@ -208,6 +214,7 @@ def test_latest_value_and_queue() -> None:
     with zenoh.open(zconf("-l", ep)) as a, zenoh.open(zconf("-e", ep, "-l", "tcp/127.0.0.1:0")) as b:
         latest = LatestValue(b, "t/x")
         queue = PayloadQueue(b, "t/x", clock=time.time)
+        ticks = TickQueue(b, "t/x", capacity=8)  # what a site's tick drains: the newest 8 of 20
         # BLOCK: this checks what the two receivers keep, not the DROP policy of the control streams
         # (which may drop part of a burst on a starved host).
         pub = declare_control_publisher(a, "t/x", block=True)
@@ -218,8 +225,13 @@ def test_latest_value_and_queue() -> None:
         assert [master_state_decoder().decode(p).seq for _, p in queue.drain()] == list(range(20))
         assert master_state_decoder().decode(latest.take()).seq == 19  # only the newest is kept
         assert latest.take() is None
+        before = time.monotonic()
+        drained = ticks.drain()
+        assert [master_state_decoder().decode(p).seq for _, p in drained] == list(range(12, 20))
+        assert all(t >= before for t, _ in drained) and ticks.drain() == [] and ticks.take_overflow() == 0
         latest.undeclare()
         queue.undeclare()
+        ticks.undeclare()
         pub.undeclare()
         # Loop statistics go out as JSON that any Zenoh client can read.
         stats = PayloadQueue(b, Keys().stats("test"))

@@ -133,8 +133,15 @@ def dead(children: list[Child]) -> Child | None:
     return next((c for c in children if c.proc.poll() is not None), None)
 
 
-def summarize(stream: live.StreamRecorder, stats: live.StatsRecorder, t_from: float) -> dict:
-    series = live.slave_series(stream.since(t_from))
+#: The summary's tracking is judged over the last seconds of a ``--duration`` run (the whole run if shorter).
+SUMMARY_WINDOW_S = 5.0
+
+
+def summarize(payloads: list[tuple[float, bytes]], stats: live.StatsRecorder, t_from: float) -> dict:
+    """The summary of a real-time run: tracking over the slave's ``payloads`` (the last
+    :data:`SUMMARY_WINDOW_S` seconds), delays and loop periods from the stats windows after
+    ``t_from`` + 1 s."""
+    series = live.slave_series(payloads)
     track = live.tracking(series) if "t" in series else {}
     seq = series.get("seq")
     lost = int(seq[-1] - seq[0] + 1 - len(seq)) if seq is not None else 0  # gaps in the received stream
@@ -236,33 +243,53 @@ def run(args: argparse.Namespace, scenario: Scenario, session: zenoh.Session, ch
         stop: threading.Event) -> int | None:
     """Wait for the services, then run until ``stop``, the duration, or a child's death.
 
+    While it runs, the demo reads the services' stats (once a second), not their 1 kHz streams:
+    the slave's newest state only through a one-slot ring (no Python callback per message), and
+    for the summary the slave's stream of the last :data:`SUMMARY_WINDOW_S` seconds, drained ten
+    times a second from a queue.
+
     Returns 0 (duration done), 1 (a child died, or the services did not come up), None (stopped).
     """
     delay = scenario.channel.delay
-    keys, stream, stats = Keys(), live.StreamRecorder(), live.StatsRecorder()
-    subs = [session.declare_subscriber(keys.slave_state, stream), session.declare_subscriber(keys.all_stats, stats)]
+    keys, stats = Keys(), live.StatsRecorder()
+    newest = session.declare_subscriber(keys.slave_state, zenoh.handlers.RingChannel(1))
+    subs = [newest, session.declare_subscriber(keys.all_stats, stats)]
     missing = wait_ready(session, keys, {"netem", "slave", "master"}, children, stop)
     # Up means tracking: the slave has left its start-up hold on the master's first messages.
     end = time.monotonic() + 30
     while not missing and not stop.is_set() and time.monotonic() < end and not dead(children):
-        last = live.slave_series(stream.payloads[-1:])
+        sample = newest.try_recv()
+        last = live.slave_series([(time.time(), sample.payload.to_bytes())]) if sample is not None else {}
         if "hold" in last and not last["hold"][-1]:
             break
         time.sleep(0.1)
+    newest.undeclare()
+    subs.remove(newest)
     t0 = time.time()
     if missing and not stop.is_set() and not dead(children):
         say("demo", f"not up after 90 s: {', '.join(sorted(missing))}")
         return 1
     if not missing:
         say("demo", "all services up" + (f", running {args.duration:g} s" if args.duration else ", Ctrl-C stops"))
+    window: zenoh.Subscriber | None = None
+    kept: list[tuple[float, bytes]] = []
     while not stop.wait(0.1):
         if c := dead(children):
             say("demo", f"{c.name} exited unexpectedly (status {c.proc.returncode}): stopping all")
             return 1
-        if args.duration and time.time() - t0 >= args.duration:
+        if not args.duration:
+            continue
+        elapsed = time.time() - t0
+        if window is None and elapsed >= args.duration - SUMMARY_WINDOW_S:
+            window = session.declare_subscriber(keys.slave_state, zenoh.handlers.FifoChannel(1 << 14))
+            subs.append(window)
+        if window is not None:
+            while (sample := window.try_recv()) is not None:
+                kept.append((time.time(), sample.payload.to_bytes()))
+        if elapsed >= args.duration:
             for sub in subs:
                 sub.undeclare()
-            summary = summarize(stream, stats, t0)
+            summary = summarize(kept, stats, t0)
             print_summary(summary, args.scenario, delay, time.time() - t0)
             if args.summary_json:
                 with open(args.summary_json, "w") as f:

@@ -9,6 +9,7 @@ its own thread, so it only stores the payload; the control tick reads it with ``
 from __future__ import annotations
 
 import threading
+import time
 from collections import deque
 from collections.abc import Callable
 
@@ -49,6 +50,41 @@ class LatestValue:
         """The newest payload received since the last call, or None."""
         sample = self._sub.try_recv()
         return None if sample is None else sample.payload.to_bytes()
+
+    def undeclare(self) -> None:
+        self._sub.undeclare()
+
+
+class TickQueue:
+    """Every payload of a 1 kHz stream, for a tick to take: Zenoh keeps them in a ``RingChannel``
+    (a Rust queue; no Python runs per message), and :meth:`drain` empties it.
+
+    Costs a site a fraction of what a Python callback per message does (docs/bench-cpu.md). The
+    arrival time of what a drain returns is the drain's own (the tick that reads it: at most one
+    period after the message came). Beyond ``capacity`` held payloads Zenoh drops the oldest; a site
+    sees that as a gap in ``seq``.
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, capacity: int = 4096,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
+        self._clock = clock
+
+    def drain(self) -> list[tuple[float, bytes]]:
+        """Remove and return every held ``(arrival_time, payload)``, oldest first."""
+        out: list[tuple[float, bytes]] = []
+        sample = self._sub.try_recv()
+        if sample is None:
+            return out
+        t = self._clock()
+        while sample is not None:
+            out.append((t, sample.payload.to_bytes()))
+            sample = self._sub.try_recv()
+        return out
+
+    def take_overflow(self) -> int:
+        """Always 0: the ring drops its oldest without telling (see the class)."""
+        return 0
 
     def undeclare(self) -> None:
         self._sub.undeclare()

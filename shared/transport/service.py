@@ -24,7 +24,7 @@ from teleop_lab.shared.scenario import Scenario, ScenarioError, load
 from teleop_lab.shared.scenario_flags import add_override_flags, overrides_from
 from teleop_lab.shared.transport.keys import Keys
 from teleop_lab.shared.transport.lockstep import SiteClock, add_clock_argument, clock_from
-from teleop_lab.shared.transport.publish import PayloadQueue, declare_control_publisher
+from teleop_lab.shared.transport.publish import PayloadQueue, TickQueue, declare_control_publisher
 from teleop_lab.shared.transport.rtloop import LoopStats, RtLoop, StatsWindow
 from teleop_lab.shared.transport.zenoh_cli import (
     add_zenoh_arguments,
@@ -101,7 +101,7 @@ class SimClock:
         return times
 
 
-def drain(ctx: ServiceContext, queue: PayloadQueue, what: str) -> list[tuple[float, bytes]]:
+def drain(ctx: ServiceContext, queue: PayloadQueue | TickQueue, what: str) -> list[tuple[float, bytes]]:
     """``queue.drain()``, counting as drops what its backlog bound threw away before this tick."""
     for _ in range(queue.take_overflow()):
         ctx.drops.drop("overflow", f"{what}: backlog full")
@@ -245,7 +245,7 @@ def run_service(name: str, args: argparse.Namespace, setup: Callable[[ServiceCon
 
 def _run_realtime(ctx: ServiceContext, adapter: SiteAdapter, pub: zenoh.Publisher, eval_pub: zenoh.Publisher | None,
                   window: StatsWindow, publish_stats: Callable[[LoopStats], None], stop: threading.Event) -> int:
-    inputs = PayloadQueue(ctx.session, adapter.input_key, clock=time.monotonic)
+    inputs = TickQueue(ctx.session, adapter.input_key)
     token = ctx.session.liveliness().declare_token(ctx.keys.alive(ctx.name))
     clock = SimClock(ctx.scenario.dt)
     what = adapter.input_key.rsplit("/", 2)[-2]  # "master" or "slave": whose states arrive
