@@ -459,10 +459,16 @@ def test_record_button_writes_a_complete_mcap(tmp_path: Path) -> None:
                         30.0, "the page to say where it records")
         path = Path(re.search(r"`([^`]+\.mcap)`", line).group(1))
         assert path.parent == (tmp_path / "rec").resolve()
-        time.sleep(4.0)
-        # Crash safety: what is on disk now, unfinished, reads up to the last second.
-        t_read = time.time()
-        partial = read_record(path)
+        # Recording until the file holds more than the 1000 steps judged below, however fast this host
+        # steps the lockstep stack (a fixed wait would judge the host's speed).
+        end = time.monotonic() + 240.0
+        while True:
+            time.sleep(1.0)
+            # Crash safety: what is on disk now, unfinished, reads up to the last second.
+            t_read = time.time()
+            partial = read_record(path, topics=["/master/state"])
+            if len(partial.messages.get("/master/state", [])) > 1100 or time.monotonic() > end:
+                break
         assert not partial.finalized
         lag = t_read - partial.messages["/master/state"][-1].publish_time * 1e-9
         # Flushed about once a second; 10 s only fails a recorder that does not flush (on any host).
