@@ -4,12 +4,12 @@ The floor: two minimal site-like services (a deadline loop at 1 kHz that sleeps,
 tick one 160-byte ``put`` and a drain of a ``FifoChannel`` subscriber, no Python callback) talking
 through a Python router, with a minimal forwarder between them on the path the proxy takes
 (publisher → router → forwarder → router → subscriber; the forwarder blocks on its channel).
-Then ``teleop demo --headless`` (real time) on the same machine, minutes later in the same
-invocation. Every figure is a share of one core over the same window length, and the services'
-figures are printed as ratios to the floor's: site services to the minimal service, netem to the
-forwarder, the demo supervisor to the minimal service.
+Then ``teleop demo --headless`` (real time) and ``teleop demo`` with the web UI (no browser) on the
+same machine, minutes later in the same invocation. Every figure is a share of one core over the
+same window length, and the services' figures are printed as ratios to the floor's: site services
+to the minimal service, netem to the forwarder, the demo supervisor to the minimal service.
 
-Run ``python bench/services_cpu.py`` (about 1.5 minutes); it prints a markdown report and writes
+Run ``python bench/services_cpu.py`` (about 2 minutes); it prints a markdown report and writes
 ``docs/bench-cpu.md``. Nothing here is a test: the numbers move with the host's load, which the
 report gives at the start and the end.
 """
@@ -109,10 +109,12 @@ def floor() -> dict[str, float]:
         stop(procs)
 
 
-def demo() -> dict[str, float]:
-    proc = subprocess.Popen([sys.executable, "-m", "teleop_lab.shared.cli", "demo", "--headless", "--port",
-                             str(free_port())], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            start_new_session=True)
+def demo(*extra: str) -> dict[str, float]:
+    """CPU of every process of ``teleop demo`` with ``extra`` flags (``--headless``, or none: with
+    the web UI, no browser attached)."""
+    proc = subprocess.Popen([sys.executable, "-m", "teleop_lab.shared.cli", "demo", *extra, "--port", str(free_port()),
+                             "--web-port", str(free_port())], cwd=ROOT, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
     try:
         for line in proc.stdout:  # type: ignore[union-attr]
             if "all services up" in line:
@@ -138,7 +140,8 @@ def machine() -> str:
 def main() -> None:
     load0, t0 = os.getloadavg()[0], time.monotonic()
     fl = floor()
-    dm = demo()
+    dm = demo("--headless")
+    dw = demo()
     load1 = os.getloadavg()[0]
     site_floor = (fl["site a"] + fl["site b"]) / 2
     ref = {"master": site_floor, "slave": site_floor, "netem": fl["forwarder"], "router": fl["router"],
@@ -150,18 +153,25 @@ def main() -> None:
             "of warm-up, as a share of one core.", "",
             "| floor process | CPU (cores) |", "|---|---|"]
     rows += [f"| {n} | {v:.3f} |" for n, v in fl.items()]
-    rows += ["", "| `teleop demo --headless` process | CPU (cores) | floor it is held against | ratio | aim |",
-             "|---|---|---|---|---|"]
-    for n, v in dm.items():
-        r = ref.get(n)
-        against = {"netem": "forwarder", "router": "router"}.get(n, "minimal site")
-        aim = aims.get(n)
-        ratio = f"{v / r:.2f}×" if r else "–"
-        verdict = "–" if aim is None or not r else (f"≤ {aim:g}×: " + ("met" if v / r <= aim else "not met"))
-        rows.append(f"| {n} | {v:.3f} | {against} ({r:.3f}) | {ratio} | {verdict} |" if r else
-                    f"| {n} | {v:.3f} | – | – | – |")
-    total = sum(dm.values())
-    rows += ["", f"The whole headless demo: {total:.2f} cores (aim ≤ 0.6: {'met' if total <= 0.6 else 'not met'})."]
+    for title, run in (("`teleop demo --headless`", dm), ("`teleop demo` with the web UI (no browser)", dw)):
+        rows += ["", f"| {title} process | CPU (cores) | floor it is held against | ratio | aim |",
+                 "|---|---|---|---|---|"]
+        for n, v in run.items():
+            r = ref.get(n)
+            against = {"netem": "forwarder", "router": "router"}.get(n, "minimal site")
+            aim = aims.get(n)
+            ratio = f"{v / r:.2f}×" if r else "–"
+            verdict = "–" if aim is None or not r else (f"≤ {aim:g}×: " + ("met" if v / r <= aim else "not met"))
+            rows.append(f"| {n} | {v:.3f} | {against} ({r:.3f}) | {ratio} | {verdict} |" if r else
+                        f"| {n} | {v:.3f} | – | – | – |")
+    total, total_web = sum(dm.values()), sum(dw.values())
+    rows += ["", f"The whole headless demo: {total:.2f} cores (aim ≤ 0.6: {'met' if total <= 0.6 else 'not met'}); "
+             f"with the web UI: {total_web:.2f} cores of the machine's {os.cpu_count()}."]
+    cores = os.cpu_count() or 1
+    if total_web >= 0.9 * cores:
+        rows.append(f"With the web UI the processes took {total_web / cores:.0%} of the machine (≥ 90 %: saturated), "
+                    "so its figures are what each process got, not what it asked for: its ratios are not judged "
+                    "against the aims' meaning (a starved process looks cheap).")
     text = "\n".join(rows) + "\n"
     print(text)
     (ROOT / "docs" / "bench-cpu.md").write_text(text)
