@@ -120,3 +120,25 @@ def test_encoder_quantises_and_force_sensor_is_seeded() -> None:
     fs = ForceSensor(ForceSensorParams(noise_std=0.02), 2, seed=4)
     samples = np.array([fs.measure(np.ones(2)) for _ in range(5000)])
     assert samples.mean() == pytest.approx(1.0, abs=0.002) and samples.std() == pytest.approx(0.02, rel=0.1)
+
+
+def test_plant_and_small_solves_agree_with_pinocchio_and_numpy() -> None:
+    # The compiled plant solves M q̈ = τ − h from the one Pinocchio pass of a tick; it must give
+    # what Pinocchio's own forward dynamics (aba) gives. The compiled force solve must give numpy's.
+    from teleop_lab.shared import robots
+    from teleop_lab.shared.blocks.plant import Plant, PlantState
+    from teleop_lab.shared.blocks.smallmat import solve, task_force
+
+    rng = np.random.default_rng(3)
+    for robot in (robots.one_dof(), robots.planar_2dof()):
+        plant = Plant(robot, DT)
+        for _ in range(20):
+            q, dq, tau = rng.normal(size=(3, robot.n))
+            x = plant.step(PlantState(q, dq, np.zeros(robot.n)), tau, np.zeros(robot.n))
+            assert x.ddq == pytest.approx(robots.forward_dynamics(robot, q, dq, tau), rel=1e-10, abs=1e-10)
+            assert x.dq == pytest.approx(dq + DT * x.ddq) and x.q == pytest.approx(q + DT * x.dq)
+    for shape in ((2, 2), (3, 3), (3, 6), (2, 1)):
+        J, tau = rng.normal(size=shape), rng.normal(size=shape[1])
+        assert task_force(J, tau) == pytest.approx(np.linalg.lstsq(J.T, tau, rcond=None)[0], rel=1e-8, abs=1e-10)
+    x, ok = solve(np.array([[1.0, 2.0], [2.0, 4.0]]), np.ones(2))
+    assert not ok and np.array_equal(x, np.zeros(2))  # singular: said, not divided by zero

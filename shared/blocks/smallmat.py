@@ -72,27 +72,39 @@ def solve(A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, bool]:
 
 
 @njit(cache=True)
+def _damped_gram_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``(A Aᵀ + μ I)⁻¹ b``, ``μ`` a 1e-12 fraction of ``trace(A Aᵀ)`` (it only matters where
+    ``A Aᵀ`` is singular)."""
+    r, c = A.shape
+    G = np.zeros((r, r))
+    for i in range(r):
+        for k in range(r):
+            acc = 0.0
+            for j in range(c):
+                acc += A[i, j] * A[k, j]
+            G[i, k] = acc
+    mu = 0.0
+    for i in range(r):
+        mu += G[i, i]
+    mu = 1e-12 * mu if mu > 0.0 else 1e-300
+    for i in range(r):
+        G[i, i] += mu
+    x, _ = solve(G, b)
+    return x
+
+
+@njit(cache=True)
 def task_force(J: np.ndarray, tau: np.ndarray) -> np.ndarray:
-    """The task-space force ``f`` with ``J^T f = τ``: exact for a square non-singular ``J``, else
-    the least-squares solution of the damped normal equations ``(J Jᵀ + μ I) f = J τ`` (``μ`` a
-    1e-12 fraction of ``trace(J Jᵀ)``, which only matters at a singularity)."""
+    """The task-space force ``f`` with ``J^T f = τ``, as ``numpy.linalg.lstsq`` gives it away from
+    singularities: exact for a square non-singular ``J``; the least-squares solution
+    ``(J Jᵀ)⁻¹ J τ`` for more joints than task axes; the least-norm one ``J (Jᵀ J)⁻¹ τ`` for fewer.
+    The Gram matrix is damped by a 1e-12 fraction of its trace, which only matters at a singularity
+    (there ``lstsq``'s least-norm answer is met only approximately)."""
     m, n = J.shape
     if m == n:
         f, ok = solve(J.T.copy(), tau)
         if ok:
             return f
-    JJt = np.zeros((m, m))
-    for i in range(m):
-        for k in range(m):
-            acc = 0.0
-            for j in range(n):
-                acc += J[i, j] * J[k, j]
-            JJt[i, k] = acc
-    mu = 0.0
-    for i in range(m):
-        mu += JJt[i, i]
-    mu = 1e-12 * mu if mu > 0.0 else 1e-300
-    for i in range(m):
-        JJt[i, i] += mu
-    f, _ = solve(JJt, mv(J, tau))
-    return f
+    if m <= n:
+        return _damped_gram_solve(J, mv(J, tau))
+    return mv(J, _damped_gram_solve(J.T.copy(), tau))
