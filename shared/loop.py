@@ -61,9 +61,9 @@ def build(scenario: Scenario) -> Teleop:
 def warm_up() -> tuple[float, bool]:
     """Run both sites' compiled steps once, so that no site's first tick has to compile them.
 
-    Numba caches what it compiles next to the sources (or under ``NUMBA_CACHE_DIR``): the first
-    run on a machine compiles the steps (about two minutes on a 2-core host), every later one
-    loads them in about a second. A service calls this before it starts its clock.
+    Numba caches what it compiles (:mod:`shared` says where: a folder per version of the sources):
+    the first run of a version on a machine compiles the steps (about 90 s on a 2-core host),
+    every later one loads them in about a second. A service calls this before it starts its clock.
 
     Returns:
         ``(seconds, compiled)``: how long it took, and whether it compiled (no cache yet).
