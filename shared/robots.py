@@ -198,15 +198,6 @@ def J(robot: Robot, q: np.ndarray) -> np.ndarray:
     return Jq[: robot.task_dim].copy()
 
 
-def kinematics(robot: Robot, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(x_task(q), J(q))`` from one forward-kinematics pass (the hot path of every tick)."""
-    if robot.task == "joint":
-        return np.array(q, dtype=float), _eye(robot.n)
-    Jq = pin.computeFrameJacobian(robot.model, robot.data, q, robot.ee_frame, pin.LOCAL_WORLD_ALIGNED)
-    m = robot.task_dim
-    return robot.data.oMf[robot.ee_frame].translation[:m].copy(), Jq[:m].copy()
-
-
 _EYES: dict[int, np.ndarray] = {}
 _TASK_EYES: dict[int, np.ndarray] = {}
 
@@ -248,8 +239,8 @@ class Dynamics(NamedTuple):
 
 def dynamics(robot: Robot, q: np.ndarray, dq: np.ndarray) -> Dynamics:
     """``M``, ``C q̇ + g``, ``g``, ``x_task`` and ``J`` at ``(q, q̇)`` from one Pinocchio pass
-    (``computeAllTerms``; the hot path of every tick: the plant, the control law, the hold torque
-    and the limits all read this one result).
+    (``computeAllTerms``; the hot path of every tick: the plant, the control law and the hold
+    torque all read this one result).
 
     ``M``, ``nle`` and ``g`` are Pinocchio's own arrays: valid until the next pass over the same
     ``robot.data`` (copy what must outlive it).
@@ -272,7 +263,3 @@ def with_own_data(robot: Robot) -> Robot:
     share it: the arrays of :func:`dynamics` are Pinocchio's own)."""
     return Robot(robot.name, robot.model, robot.model.createData(), robot.D, robot.ee_frame, robot.task, robot.urdf)
 
-
-def integrate(robot: Robot, q: np.ndarray, v_dt: np.ndarray) -> np.ndarray:
-    """``q ⊕ v dt`` on the configuration manifold."""
-    return pin.integrate(robot.model, q, v_dt)

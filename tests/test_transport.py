@@ -228,7 +228,7 @@ def test_latest_value_and_queue() -> None:
         before = time.monotonic()
         drained = ticks.drain()
         assert [master_state_decoder().decode(p).seq for _, p in drained] == list(range(12, 20))
-        assert all(t >= before for t, _ in drained) and ticks.drain() == [] and ticks.take_overflow() == 0
+        assert all(t >= before for t, _ in drained) and ticks.drain() == []
         latest.undeclare()
         queue.undeclare()
         ticks.undeclare()

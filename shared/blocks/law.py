@@ -31,9 +31,6 @@ from typing import Any, Protocol
 
 import numpy as np
 
-EMPTY = np.zeros(0)
-EMPTY.flags.writeable = False
-
 #: What a master step returns (for the reader: numba does not read annotations).
 MASTER_OUT = Any
 #: What a slave step returns.

@@ -12,7 +12,7 @@ from numba import njit
 
 from teleop_lab.shared import robots
 from teleop_lab.shared.blocks.smallmat import solve
-from teleop_lab.shared.robots import Dynamics, Robot
+from teleop_lab.shared.robots import Robot
 
 
 class PlantState(NamedTuple):
@@ -54,10 +54,10 @@ class Plant:
         zero = np.zeros(self.robot.n)
         return PlantState(np.array(q, float), zero, zero)
 
-    def step(self, x: PlantState, tau: np.ndarray, tau_ext: np.ndarray, dyn: Dynamics | None = None) -> PlantState:
-        """Advance one sample under joint torque ``tau`` and external joint torque ``J^T f_ext``;
-        ``dyn`` is the model at ``(x.q, x.dq)`` if the caller already has it."""
-        d = robots.dynamics(self.robot, x.q, x.dq) if dyn is None else dyn
+    def step(self, x: PlantState, tau: np.ndarray, tau_ext: np.ndarray) -> PlantState:
+        """Advance one sample under joint torque ``tau`` and external joint torque ``J^T f_ext``
+        (the sites run :func:`semi_implicit_euler` inside their compiled steps instead)."""
+        d = robots.dynamics(self.robot, x.q, x.dq)
         h = d.nle + self.robot.D * x.dq
         q, dq, ddq = semi_implicit_euler(d.M, h, np.asarray(tau, float) + tau_ext, x.q, x.dq, self.dt)
         return PlantState(q, dq, ddq)

@@ -82,10 +82,6 @@ class TickQueue:
             sample = self._sub.try_recv()
         return out
 
-    def take_overflow(self) -> int:
-        """Always 0: the ring drops its oldest without telling (see the class)."""
-        return 0
-
     def undeclare(self) -> None:
         self._sub.undeclare()
 

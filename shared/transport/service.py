@@ -101,7 +101,7 @@ class SimClock:
         return times
 
 
-def drain(ctx: ServiceContext, queue: PayloadQueue | TickQueue, what: str) -> list[tuple[float, bytes]]:
+def drain(ctx: ServiceContext, queue: PayloadQueue, what: str) -> list[tuple[float, bytes]]:
     """``queue.drain()``, counting as drops what its backlog bound threw away before this tick."""
     for _ in range(queue.take_overflow()):
         ctx.drops.drop("overflow", f"{what}: backlog full")
@@ -248,7 +248,6 @@ def _run_realtime(ctx: ServiceContext, adapter: SiteAdapter, pub: zenoh.Publishe
     inputs = TickQueue(ctx.session, adapter.input_key)
     token = ctx.session.liveliness().declare_token(ctx.keys.alive(ctx.name))
     clock = SimClock(ctx.scenario.dt)
-    what = adapter.input_key.rsplit("/", 2)[-2]  # "master" or "slave": whose states arrive
 
     def on_stats(stats: LoopStats) -> None:
         ctx.counters.update(catch_up_steps=clock.extra_steps, stalls=clock.stalls)  # once a second, not per tick
@@ -256,7 +255,7 @@ def _run_realtime(ctx: ServiceContext, adapter: SiteAdapter, pub: zenoh.Publishe
 
     def on_tick(_k: int, start: float) -> None:
         for t in clock.steps(ctx.local_time(start)):
-            arrived = [(ctx.local_time(a), p) for a, p in drain(ctx, inputs, what)]
+            arrived = [(ctx.local_time(a), p) for a, p in inputs.drain()]
             out = adapter.step(t, arrived, None)
             out.t_send = time.time()  # the transport stamps its own clock; the site's t is local
             pub.put(encode(out))
