@@ -214,7 +214,6 @@ def test_latest_value_and_queue() -> None:
     with zenoh.open(zconf("-l", ep)) as a, zenoh.open(zconf("-e", ep, "-l", "tcp/127.0.0.1:0")) as b:
         latest = LatestValue(b, "t/x")
         queue = PayloadQueue(b, "t/x", clock=time.time)
-        ticks = TickQueue(b, "t/x", capacity=8)  # what a site's tick drains: the newest 8 of 20
         # BLOCK: this checks what the two receivers keep, not the DROP policy of the control streams
         # (which may drop part of a burst on a starved host).
         pub = declare_control_publisher(a, "t/x", block=True)
@@ -225,13 +224,8 @@ def test_latest_value_and_queue() -> None:
         assert [master_state_decoder().decode(p).seq for _, p in queue.drain()] == list(range(20))
         assert master_state_decoder().decode(latest.take()).seq == 19  # only the newest is kept
         assert latest.take() is None
-        before = time.monotonic()
-        drained = ticks.drain()
-        assert [master_state_decoder().decode(p).seq for _, p in drained] == list(range(12, 20))
-        assert all(t >= before for t, _ in drained) and ticks.drain() == []
         latest.undeclare()
         queue.undeclare()
-        ticks.undeclare()
         pub.undeclare()
         # Loop statistics go out as JSON that any Zenoh client can read.
         stats = PayloadQueue(b, Keys().stats("test"))
@@ -240,6 +234,40 @@ def test_latest_value_and_queue() -> None:
         _run_loop(loop, 60, on_stats=publish_stats)
         assert wait_for(lambda: len(stats) >= 1, 30.0)
         assert msgspec.json.decode(stats.drain()[0][1], type=LoopStats).service == "test"
+
+
+def test_tick_queue_keeps_the_newest_in_order() -> None:
+    # What a site's tick drains: a ring of 8. Each drain returns at most 8, in order, stamped with
+    # the drain's own time; across drains nothing repeats or goes back; a burst of 20 drained whole
+    # leaves its newest 8 (what the ring dropped was the oldest).
+    ep = free_endpoint()
+    decode = master_state_decoder().decode
+    with zenoh.open(zconf("-l", ep)) as a, zenoh.open(zconf("-e", ep, "-l", "tcp/127.0.0.1:0")) as b:
+        ticks = TickQueue(b, "t/tick", capacity=8)
+        pub = declare_control_publisher(a, "t/tick", block=True)
+        assert wait_for(lambda: pub.matching_status, 30.0)
+        # Bursts of 20 until one is drained whole: on a loaded host the first puts after the matching
+        # status can be lost (as in the router test below); what is judged holds whenever they arrive.
+        drains: list[list[int]] = []
+        burst, end = 0, time.monotonic() + 30.0
+        while not (drains and drains[-1][-1] == 20 * burst - 1) and time.monotonic() < end:
+            for i in range(20):
+                pub.put(encode(master(20 * burst + i)))
+            burst += 1
+            time.sleep(0.5)
+            before = time.monotonic()
+            got = ticks.drain()
+            assert all(t >= before for t, _ in got)
+            if got:
+                drains.append([decode(p).seq for _, p in got])
+        last = 20 * burst - 1
+        assert drains and drains[-1][-1] == last, drains
+        assert all(len(d) <= 8 for d in drains) and len(drains[-1]) == 8  # a whole burst: the newest 8
+        seqs = [k for d in drains for k in d]
+        assert seqs == sorted(set(seqs))
+        assert drains[-1] == list(range(last - 7, last + 1)) and ticks.drain() == []
+        ticks.undeclare()
+        pub.undeclare()
 
 
 def test_router_process_routes_and_stops_cleanly() -> None:
