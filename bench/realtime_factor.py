@@ -137,8 +137,8 @@ def main() -> int:
         f"{rest / aba:.1f} |",
         f"| one Pinocchio aba call (the reference) | {aba:.2f} | 1.0 |",
         "",
-        "The parts are timed inside the running loop (a timer around each call adds about 0.2 µs a call), "
-        "the whole tick without timers.",
+        "The parts are timed inside the running loop (each part's figure includes its timer's own cost); the "
+        "whole tick is timed without timers, and the rest is the whole less the parts.",
         "",
         f"- Realtime factor: aim ≥ {AIM_RTF:.0f}x; measured {median_rtf:.1f}x: "
         + ("met." if median_rtf >= AIM_RTF else f"not met, short by a factor {AIM_RTF / median_rtf:.1f}."),
