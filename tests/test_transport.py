@@ -218,11 +218,21 @@ def test_latest_value_and_queue() -> None:
         # (which may drop part of a burst on a starved host).
         pub = declare_control_publisher(a, "t/x", block=True)
         assert wait_for(lambda: pub.matching_status, 30.0)
-        for i in range(20):
-            pub.put(encode(master(i)))
-        assert wait_for(lambda: len(queue) == 20, 30.0)
-        assert [master_state_decoder().decode(p).seq for _, p in queue.drain()] == list(range(20))
-        assert master_state_decoder().decode(latest.take()).seq == 19  # only the newest is kept
+        # Bursts of 20 until one arrives whole: on a loaded host the first puts after the matching
+        # status can be lost (as in the tick-queue test above); what is judged holds whenever they
+        # arrive: the queue keeps every message in order, the latest value only the newest.
+        decode = master_state_decoder().decode
+        seqs: list[int] = []
+        burst, end = 0, time.monotonic() + 60.0
+        while burst == 0 or seqs[-20:] != list(range(20 * burst - 20, 20 * burst)):
+            assert time.monotonic() < end, seqs
+            for i in range(20):
+                pub.put(encode(master(20 * burst + i)))
+            burst += 1
+            wait_for(lambda: len(queue) >= 20, 5.0)  # a whole burst, or give the route time
+            seqs += [decode(p).seq for _, p in queue.drain()]
+        assert seqs == sorted(set(seqs))  # in order, none twice
+        assert decode(latest.take()).seq == 20 * burst - 1  # only the newest is kept
         assert latest.take() is None
         latest.undeclare()
         queue.undeclare()
@@ -230,9 +240,12 @@ def test_latest_value_and_queue() -> None:
         # Loop statistics go out as JSON that any Zenoh client can read.
         stats = PayloadQueue(b, Keys().stats("test"))
         publish_stats = stats_publisher(a, Keys().stats("test"))
-        loop = RtLoop(1e-3, service="test", window=0.05)
-        _run_loop(loop, 60, on_stats=publish_stats)
-        assert wait_for(lambda: len(stats) >= 1, 30.0)
+        # Short runs until a report arrives: the first after a new publisher may be lost (see above).
+        end = time.monotonic() + 30.0
+        while len(stats) == 0 and time.monotonic() < end:
+            _run_loop(RtLoop(1e-3, service="test", window=0.05), 60, on_stats=publish_stats)
+            wait_for(lambda: len(stats) >= 1, 1.0)
+        assert len(stats) >= 1
         assert msgspec.json.decode(stats.drain()[0][1], type=LoopStats).service == "test"
 
 
