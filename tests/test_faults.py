@@ -1,6 +1,8 @@
 """Faults with real processes on loopback: kill -9 of each service (on the lockstep clock, judged by
-exact counts and steps), a bus flood of random payloads at every subscribed key, and crafted master
-messages (stale, duplicate, jump, far-off clock) on the real-time clock.
+exact counts and steps), a bus flood of random payloads at every subscribed key, crafted master
+messages (stale, duplicate, jump, far-off clock) handed to a lockstep slave by the test playing the
+proxy (every state compared byte for byte with the in-process site's), and the far-off clock through
+the real-time proxy (what its statistics show).
 
 Only what holds on any host is asserted: who is alive, what is counted, what the slave acted on, the
 torque limit, and on the lockstep clock the step at which each rule acts. Rates and latencies are
@@ -30,13 +32,13 @@ from teleop_lab.shared.codec import (
     operator_command_decoder,
     slave_state_decoder,
 )
-from teleop_lab.shared.messages import MasterState, OperatorCommand, SlaveState
+from teleop_lab.shared.messages import MasterState, OperatorCommand, SlaveState, SlaveTruth
 from teleop_lab.shared.scenario import load
 from teleop_lab.shared.sites import MasterSite, SlaveSite
 from teleop_lab.shared.transport import live_metrics as live
 from tests.harness.net import wait_for
 from tests.harness.procs import ROOT
-from tests.harness.scripted import Injection, ScriptedMaster
+from tests.harness.scripted import ScriptedMaster, ScriptedProxy, master_message
 from tests.harness.stack import DELAY, SCENARIO, K, Stack, peak
 
 SC = load(SCENARIO)
@@ -277,83 +279,136 @@ def _counter_settled(s: Stack, name: str, timeout: float = 10.0) -> int:
     return last if last is not None else -1
 
 
+# --- crafted master messages handed to a lockstep slave, the test playing the proxy ------------------
+
+
+@pytest.fixture
+def lockstep_slave(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+    """Router and a fresh slave on the lockstep clock; no proxy: the test hands the steps."""
+    s = Stack(tmp_path_factory.mktemp("scripted-lockstep"))
+    try:
+        s.boot(("slave",), track=False)
+        yield s
+    finally:
+        s.close()
+
+
+Q0 = SlaveSite(SC).x.q.copy()  # where the slave starts: the scripted master holds it there
+
+
+def _regular(k: int, q: np.ndarray = Q0, t_offset: float = 0.0) -> bytes:
+    """The master's message of step ``k`` (numbered from 1000), sent at its step time."""
+    return master_message(1000 + k, k * SC.dt + t_offset, q)
+
+
+def _in_process(script: list[list[bytes]]) -> tuple[list[bytes], SlaveSite]:
+    """What :class:`SlaveSite` computes on the same inputs at the same steps, as the service encodes it."""
+    site, out = SlaveSite(SC), []
+    decode = master_state_decoder(site.robot.n, site.robot.task_dim).decode
+    for k, inputs in enumerate(script):
+        t = k * SC.dt
+        for p in inputs:
+            site.receive(t, decode(p))
+        site.seq = k
+        out.append(encode(site.step(t)))
+    return out, site
+
+
+def _play(s: Stack, script: list[list[bytes]]) -> tuple[list[SlaveState], dict, np.ndarray]:
+    """Hand ``script`` to the slave step by step; its states, its counters after the last step, and
+    the true velocity of every step. Checks that every state is byte for byte the in-process site's."""
+    proxy = ScriptedProxy(s.session, K, "slave", SC.dt)
+    try:
+        got = [proxy.step(k, inputs) for k, inputs in enumerate(script)]
+    finally:
+        proxy.close()
+    want, site = _in_process(script)
+    differ = [k for k, (g, w) in enumerate(zip(got, want, strict=True)) if g != w]
+    assert not differ, f"{len(differ)} slave states differ from the in-process site's, first at step {differ[0]}"
+    n = len(script)
+    assert wait_for(lambda: (s.counter("slave", "steps") or 0) >= n, 30.0), "no stats after the last step"
+    assert wait_for(lambda: len(s.truth_seq) >= n, 30.0), f"truth for {len(s.truth_seq)} of {n} steps"
+    counters = s.stats.get("slave")[-1]["counters"]
+    c = site.counters  # each refusal for the reason the in-process site gives
+    assert [counters[k] for k in ("jumps", "ahead", "resyncs", "holds")] == [c.jumps, c.ahead, c.resyncs, c.holds]
+    assert counters["master_stale"] == c.stale + c.jumps + c.ahead
+    dq = np.array([t.dq for t in _decoded(s.truth_seq, SlaveTruth)[:n]])
+    dec = slave_state_decoder()
+    return [dec.decode(p) for p in got], counters, dq
+
+
+def _tracking_from(states: list[SlaveState]) -> int:
+    """The step the slave left its start-up hold (asserting it did)."""
+    first = next((k for k, st in enumerate(states) if not st.hold), None)
+    assert first is not None, "the slave never left its start-up hold"
+    return first
+
+
+def test_lockstep_stale_and_duplicate_master_messages_ignored(lockstep_slave: Stack) -> None:
+    """20 duplicates of the step's message (+2.5 rad) and 20 messages 50 steps old (-2.5 rad), each
+    after a regular one: every one counted as stale, none acted on, at every step."""
+    script = [[_regular(k)] for k in range(700)]
+    for j in range(20):
+        k = 200 + 20 * j
+        script[k].append(master_message(1000 + k, k * SC.dt, Q0 + 2.5))            # a duplicate seq
+        script[k + 10].append(master_message(1000 + k - 40, k * SC.dt, Q0 - 2.5))   # 50 steps older
+    states, counters, _ = _play(lockstep_slave, script)
+    start = _tracking_from(states)
+    after = states[start:]
+    dev = max(float(np.max(np.abs(np.asarray(st.q_ref) - Q0))) for st in after)
+    print(f"\n40 crafted: stale {counters['master_stale']}, accepted {counters['master_accepted']}; tracking "
+          f"from step {start}; max |q_ref - q0| {dev:.1e} rad; holds after it {sum(st.hold for st in after)}")
+    assert start < 200, "still in the start-up hold when the crafted messages began"
+    assert counters["master_stale"] == 40 and counters["master_accepted"] == 700 and counters["jumps"] == 0
+    assert dev == 0.0 and not any(st.hold for st in after), "the slave acted on a stale or duplicate reference"
+
+
+def test_lockstep_jump_in_reference_stays_within_limits(lockstep_slave: Stack) -> None:
+    """A valid next-seq message 2.5 rad from the last, held 1.5 s, then back: the jump rule refuses it
+    at once; whatever the slave then takes, the torque limit and the velocity braking hold at every
+    step (the truth of every step is there: lockstep publishes it BLOCK). The rule itself, in
+    process: test_slave_rejects_jump below."""
+    jump = Q0 + np.array([2.5, -2.5])
+    script = [[_regular(k, Q0 if k < 300 or k >= 1800 else jump)] for k in range(3300)]
+    states, counters, dq = _play(lockstep_slave, script)
+    u = np.array([st.u for st in states])
+    q_ref = np.array([st.q_ref for st in states])
+    took = int(np.argmax(np.any(np.abs(q_ref - Q0) > 1e-9, axis=1)))
+    print(f"\njump of 2.5 rad at step 300: refused (jumps {counters['jumps']}), reference first moved at step "
+          f"{took}; peak |u| {np.abs(u).max():.3f} N m (limit {TAU_MAX}); peak true |dq| {np.abs(dq).max():.2f} "
+          f"rad/s (limit {V_MAX}, bound {V_MARGIN * V_MAX})")
+    assert _tracking_from(states) < 300
+    assert counters["jumps"] >= 1 and np.all(q_ref[300] == Q0), "the jump was taken at once"
+    assert np.abs(u).max() <= TAU_MAX + 1e-9, "torque above the limit"
+    assert np.abs(dq).max() <= V_MARGIN * V_MAX, "velocity far above the limit"
+
+
+def test_lockstep_master_clock_far_off_changes_nothing(lockstep_slave: Stack) -> None:
+    """t_send ± 1 h: the slave judges freshness by seq and its own step, so it takes every message and
+    never holds, exactly as with the master's clock right."""
+    script = [[_regular(k, t_offset=(0.0, 3600.0, -3600.0)[k // 1000])] for k in range(3000)]
+    states, counters, _ = _play(lockstep_slave, script)
+    start = _tracking_from(states)
+    print(f"\nclock offsets 0, +1 h, -1 h: accepted {counters['master_accepted']}, stale {counters['master_stale']}, "
+          f"tracking from step {start}, holds after it {sum(st.hold for st in states[start:])}")
+    assert counters["master_accepted"] == 3000 and counters["master_stale"] == 0
+    assert start < 1000 and not any(st.hold for st in states[start:])
+
+
+# --- the master's clock far off, through the real-time proxy: what netem's statistics show ---------
+
+
 class TestScriptedMaster:
-    """Crafted master messages; torn down before the next class starts its stack."""
+    """Crafted master messages through the proxy on the real-time clock; torn down before the next
+    class starts its stack."""
 
-    def test_stale_and_duplicate_master_messages_ignored(self, scripted: Stack) -> None:
+    def test_master_clock_far_off_shows_in_netems_age_only(self, scripted: Stack) -> None:
+        """t_send ± 1 h through the real-time proxy: netem's age statistics (the sender's clock against
+        its own) show the offset, and the slave refuses none of the messages as stale (what the slave
+        does with them, exactly: test_lockstep_master_clock_far_off_changes_nothing)."""
         s = scripted
         q0 = s.slave_q()
-        sm = ScriptedMaster(s.session, K.link_master_state, q0).start()
-        try:
-            assert s.wait_tracking(30), "the slave never tracked the scripted master"
-            stale0 = _counter_settled(s, "master_stale")
-            t0 = time.time()
-            # Far from the reference: if the slave ever acted on one, q_ref would show it.
-            for _ in range(20):
-                sm.inject(Injection(0, +2.5))     # a duplicate of the last regular seq
-                time.sleep(0.02)
-                sm.inject(Injection(-50, -2.5))   # an old message (200 ms older), e.g. a late duplicate path
-                time.sleep(0.02)
-            time.sleep(0.5)
-            t1 = time.time()
-            stale = _counter_settled(s, "master_stale") - stale0
-        finally:
-            sm.stop()
-        series = s.slave_since(t0)
-        during = series["t_send"] <= t1
-        # Tracking, q_ref = K_p q_m^d = q0 exactly; in a hold (the loaded machine's stalls trip the
-        # watchdog) it is the measured position the slave stopped at, a few mrad off.
-        tracking = during & ~series["hold"]
-        dev = float(np.max(np.abs(series["q_ref"][tracking] - q0)))
-        dev_all = float(np.max(np.abs(series["q_ref"][during] - q0)))
-        print(f"\n40 crafted (20 duplicates, 20 older): counted stale {stale}; "
-              f"max |q_ref - q0| {dev:.2e} rad tracking, "
-              f"{dev_all:.2e} with holds; "
-              f"peak |u| {peak(series, 'u_s', during):.3f} N m; hold {series['hold'][during].mean():.1%}")
-        assert stale == 40, "every duplicate and older message is counted as master_stale, nothing else"
-        assert dev < 1e-9 and dev_all < 0.1, "the slave acted on a stale or duplicate reference"
-        assert peak(series, "u_s") <= TAU_MAX + 1e-9
-
-
-    def test_jump_in_reference_stays_within_limits(self, scripted: Stack) -> None:
-        """A next-seq message far from the last: refused by the jump rule (counted in ``jumps``) until
-        the watchdog gives up on the old reference; whatever the slave takes, the torque limit and the
-        velocity braking hold. The rule itself, exactly: test_slave_rejects_jump below."""
-        s = scripted
-        q0 = s.slave_q()
-        sm = ScriptedMaster(s.session, K.link_master_state, q0).start()
-        try:
-            assert s.wait_tracking(30)
-            time.sleep(0.5)
-            t0 = time.time()
-            sm.q = q0 + np.array([2.5, -2.5])  # a 2.5 rad step on both joints, valid seq, valid everything
-            time.sleep(1.5)
-            sm.q = q0.copy()
-            time.sleep(1.5)
-            t1 = time.time()
-        finally:
-            sm.stop()
-        series = s.slave_since(t0)
-        win = series["t_send"] <= t1
-        took = bool(np.any(np.abs(series["q_ref"][win] - q0) > 2.0))
-        # The true velocity where its message arrived (real time: the truth stream, like the states, is
-        # published DROP, so a starved host may lose a few); judged only if nearly all did.
-        have = win & np.isfinite(series["dq_s"]).all(axis=1)
-        assert have.sum() >= 0.9 * win.sum(), f"truth for {have.sum()} of {win.sum()} slave states"
-        du, dv = peak(series, "u_s", win), peak(series, "dq_s", have)
-        print(f"\njump of 2.5 rad: acted on {took}; peak |u| {du:.3f} N m (limit {TAU_MAX}); peak |dq| {dv:.2f} rad/s "
-              f"(limit {V_MAX}, bound {V_MARGIN * V_MAX}); peak |q - q0| "
-              f"{float(np.max(np.abs(series['q_s'][have] - q0))):.2f} rad")
-        assert du <= TAU_MAX + 1e-9, "torque above the limit"
-        assert dv <= V_MARGIN * V_MAX, "velocity far above the limit"
-
-
-    def test_master_clock_far_off_changes_nothing_for_the_slave(self, scripted: Stack) -> None:
-        """t_send ± 1 h: the slave judges freshness by seq and local arrival, so it accepts every message and
-        does not hold; netem's age statistics (sender's clock vs its own) show the offset."""
-        s = scripted
-        q0 = s.slave_q()
-        accepted0, stale0 = _counter_settled(s, "master_accepted"), _counter_settled(s, "master_stale")
+        stale0 = _counter_settled(s, "master_stale")
         sm = ScriptedMaster(s.session, K.master_state, q0)  # the raw key: through the proxy, like a master
         phases: dict[float, tuple[float, float]] = {}
         try:
@@ -366,25 +421,15 @@ class TestScriptedMaster:
                 phases[offset] = (t_a, time.time())
         finally:
             sm.stop()
-        accepted = _counter_settled(s, "master_accepted") - accepted0
-        stale = s.counter("slave", "master_stale") - stale0
+        stale = _counter_settled(s, "master_stale") - stale0
         ages = {off: [w["master/state"]["age_ms"]["p50"] for w in s.stats.get("netem")
                       if t_a + 1.0 <= w["t"] <= t_b and w["master/state"]["age_ms"]["p50"] is not None]
                 for off, (t_a, t_b) in phases.items()}
-        holds = {}
-        for off, (t_a, t_b) in phases.items():
-            # By the slave's send time, not by a sample count: a starved slave ticks below 1 kHz, and a
-            # count would reach past the phase into the hold after the scripted master stops.
-            ser = s.slave_since(t_a + 0.5)
-            holds[off] = float(ser["hold"][ser["t_send"] <= t_b].mean())
-        print(f"\nsent {sm.sent}, slave accepted {accepted}, stale {stale}; hold fraction by offset {holds}; "
+        print(f"\nsent {sm.sent}, slave stale {stale}; "
               f"netem age p50 (ms) by offset { {k: [round(a) for a in v] for k, v in ages.items()} }")
-        assert accepted == sm.sent and stale == 0, "the slave judged messages by the sender's clock"
+        assert stale == 0, "the slave judged messages by the sender's clock"
         for off, a in ages.items():
             assert a and all(abs(x + off * 1e3) < 1000 for x in a), f"netem's age does not show the {off} s offset"
-        # The slave judged nothing by the sender's clock: what holds there are the scripted master's
-        # own gaps (seen only when this test process was starved), never the offset's.
-        assert holds[3600.0] <= max(holds[0.0], 0.2) and holds[-3600.0] <= max(holds[0.0], 0.2), holds
 
 
 # --- the same rules in process, cheap and exact: SlaveSite.receive on its own ------------------------
