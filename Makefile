@@ -25,4 +25,3 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(VENV)/bin/python bench/realtime_factor.py
 	$(VENV)/bin/python bench/services_cpu.py
-	$(VENV)/bin/python bench/services_latency.py

@@ -1,35 +1,58 @@
-"""CPU of the services against the floor of a minimal 1 kHz Python Zenoh service, in one run.
+"""The services against the floor of a minimal 1 kHz Python Zenoh service, all in one invocation.
 
-The floor: two minimal site-like services (a deadline loop at 1 kHz that sleeps, never spins; per
-tick one 160-byte ``put`` and a drain of a ``FifoChannel`` subscriber, no Python callback) talking
-through a Python router, with a minimal forwarder between them on the path the proxy takes
-(publisher → router → forwarder → router → subscriber; the forwarder blocks on its channel).
-Then ``teleop demo --headless`` (real time) and ``teleop demo`` with the web UI (no browser) on the
-same machine, minutes later in the same invocation. Every figure is a share of one core over the
-same window length, and the services' figures are printed as ratios to the floor's: site services
-to the minimal service, netem to the forwarder, the demo supervisor to the minimal service.
+1. **The floor**: two minimal site-like services (a deadline loop at 1 kHz that sleeps, never
+   spins; per tick one 160-byte ``put`` stamped with its wall time and a drain of a ``FifoChannel``
+   subscriber, no Python callback) talking through a Python router, with a minimal forwarder
+   between them on the path the proxy takes (publisher → router → forwarder → router →
+   subscriber; the forwarder blocks on its channel). Measured: CPU per process, each site's
+   overruns and period p99, and the one-way latency through the forwarder (arrival here, a client
+   of the same router, minus the sender's stamp).
+2. **``teleop demo --headless``** and 3. **``teleop demo`` with the web UI** (no browser), each on
+   the real-time clock with ``T = 0``: CPU per process over the same window length, the sites'
+   overruns and period p99 from their own 1 Hz statistics in that window, then (the CPU window
+   over) the one-way latency master → netem → ``link/master/state`` at ``T = 0`` and the delay
+   error at ``T`` = 0.25, 0.5 and 2 s (set at run time through netem's queryable).
 
-Run ``python bench/services_cpu.py`` (about 2 minutes); it prints a markdown report and writes
-``docs/bench-cpu.md``. Nothing here is a test: the numbers move with the host's load, which the
+Every figure of a service is also printed as a ratio to the floor's in this same run (site services
+to the minimal site, netem to the forwarder, the latency to the forwarder's) and held against the
+aims of the cost-per-tick issue. The **delay error** is the age on arrival (here, minus the master's
+stamp) minus ``T`` minus the median one-way latency at ``T = 0`` of the same run: what the delay
+adds beyond the path.
+
+Run ``python bench/services_cpu.py`` (about 4 minutes); it prints a markdown report and writes
+``docs/benchmarks.md``. Nothing here is a test: the numbers move with the host, whose load the
 report gives at the start and the end.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 import socket
 import subprocess
 import sys
+import threading
 import time
 from importlib.metadata import version
 from pathlib import Path
 
-from services_latency import children, cpu_s, spawn  # bench/ is this script's directory: on sys.path
+import numpy as np
+import zenoh
 
 ROOT = Path(__file__).resolve().parents[1]
-WINDOW_S = 20.0
+sys.path.insert(0, str(ROOT))  # a plain `python bench/…` run, without the editable install
+
+from teleop_lab.shared.codec import peek_header  # noqa: E402
+from teleop_lab.shared.transport import live_metrics as live  # noqa: E402
+from teleop_lab.shared.transport.keys import Keys  # noqa: E402
+
+WINDOW_S = 20.0  # CPU and loop window of every run
 WARMUP_S = 4.0
+LATENCY_S = 5.0  # one-way latency window
+DELAYS = (0.25, 0.5, 2.0)
+DELAY_WINDOW_S = 4.0
+K = Keys("teleop")  # the demo's prefix
 
 # Both floor programs: a client session to the router at argv[1], keys argv[2] (theirs out) and argv[3] (in).
 SESSION = """
@@ -40,23 +63,33 @@ for k, v in (("mode", '"client"'), ("connect/endpoints", f'["{ep}"]'), ("scoutin
     conf.insert_json5(k, v)
 """
 
+# Runs argv[4] seconds, then prints its loop's statistics as JSON (an overrun: a tick that starts
+# more than half a period late, as the services' RtLoop counts it).
 MINIMAL = SESSION + """
+import json, struct
+seconds = float(sys.argv[4])
 with zenoh.open(conf) as s:
     pub = s.declare_publisher(out_key, congestion_control=zenoh.CongestionControl.DROP,
                               priority=zenoh.Priority.REAL_TIME, express=True)
     sub = s.declare_subscriber(in_key, zenoh.handlers.FifoChannel(1024))
-    payload, period, got = bytes(160), 0.001, 0
-    t = time.monotonic()
-    while True:
-        t += period
-        pub.put(payload)
+    pad, period, got, overruns, starts = bytes(152), 0.001, 0, 0, []
+    t = t_start = time.monotonic()
+    while t - t_start < seconds:
+        start = time.monotonic()
+        starts.append(start)
+        if start - t > period / 2:
+            overruns += 1
+            t = start  # an overrun: re-anchor, never replay a burst
+        pub.put(struct.pack("d", time.time()) + pad)
         while sub.try_recv() is not None:
             got += 1
+        t += period
         late = t - time.monotonic()
         if late > 0:
             time.sleep(late)
-        else:
-            t = time.monotonic()  # an overrun: re-anchor, never replay a burst
+    periods = sorted(b - a for a, b in zip(starts, starts[1:]))
+    print(json.dumps({"ticks": len(starts), "overruns": overruns, "received": got,
+                      "p99_ms": periods[int(0.99 * (len(periods) - 1))] * 1e3}), flush=True)
 """
 
 FORWARDER = SESSION + """
@@ -75,6 +108,26 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def spawn(*args: str, stdout: int = subprocess.DEVNULL) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, *args], cwd=ROOT, stdout=stdout, stderr=subprocess.DEVNULL,
+                            start_new_session=True, text=True)
+
+
+def cpu_s(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime
+
+
+def children(pid: int) -> dict[str, int]:
+    """Service name → pid of the demo's children (their command lines are ``-m teleop_lab.shared.cli NAME``)."""
+    out = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        for child in (task / "children").read_text().split():
+            argv = Path(f"/proc/{child}/cmdline").read_bytes().split(b"\0")
+            out[argv[3].decode() if len(argv) > 3 else child] = int(child)
+    return out
+
+
 def shares(pids: dict[str, int], seconds: float) -> dict[str, float]:
     """Per process: CPU seconds over ``seconds`` of wall time, as a share of one core."""
     t0, c0 = time.monotonic(), {n: cpu_s(p) for n, p in pids.items()}
@@ -88,40 +141,99 @@ def stop(procs: list[subprocess.Popen]) -> None:
         p.terminate()
     for p in procs:
         try:
-            p.wait(timeout=5)
+            p.wait(timeout=10)
         except subprocess.TimeoutExpired:
             p.kill()
+            p.wait()
 
 
-def floor() -> dict[str, float]:
+def client(endpoint: str) -> zenoh.Session:
+    conf = zenoh.Config()
+    for k, v in (("mode", '"client"'), ("connect/endpoints", json.dumps([endpoint])),
+                 ("scouting/multicast/enabled", "false")):
+        conf.insert_json5(k, v)
+    return zenoh.open(conf)
+
+
+def ages_ms(s: zenoh.Session, key: str, seconds: float, stamp: str) -> np.ndarray:
+    """Arrival wall time minus the sender's stamp of every message on ``key`` for ``seconds`` (ms).
+
+    ``stamp``: ``"header"`` (a project message's ``t_send``) or ``"double"`` (the floor's first 8 bytes).
+    """
+    got: list[float] = []
+    lock = threading.Lock()
+
+    def on(sample: zenoh.Sample) -> None:
+        now, payload = time.time(), sample.payload.to_bytes()
+        t_send = peek_header(payload).t_send if stamp == "header" else float(np.frombuffer(payload[:8])[0])
+        with lock:
+            got.append(now - t_send)
+
+    sub = s.declare_subscriber(key, on)
+    time.sleep(seconds)
+    sub.undeclare()
+    with lock:
+        return np.array(got) * 1e3
+
+
+def pct(a: np.ndarray, q: float) -> float:
+    return float(np.percentile(a, q)) if a.size else float("nan")
+
+
+def floor() -> dict:
+    """CPU, loop and forwarder latency of the floor (module docstring, 1)."""
     ep = f"tcp/127.0.0.1:{free_port()}"
+    run_s = WARMUP_S + WINDOW_S + LATENCY_S + 3.0
     procs = [spawn("-m", "teleop_lab.shared.transport.router", "-l", ep)]
     try:
         time.sleep(2.0)
         # a publishes on a/out, which the forwarder carries to b/in; b answers on a/in, straight through the router.
         procs.append(spawn("-c", FORWARDER, ep, "b/in", "a/out"))  # out_key, in_key: carries a/out to b/in
-        procs.append(spawn("-c", MINIMAL, ep, "a/out", "a/in"))
-        procs.append(spawn("-c", MINIMAL, ep, "a/in", "b/in"))
+        procs.append(spawn("-c", MINIMAL, ep, "a/out", "a/in", repr(run_s), stdout=subprocess.PIPE))
+        procs.append(spawn("-c", MINIMAL, ep, "a/in", "b/in", repr(run_s), stdout=subprocess.PIPE))
         time.sleep(WARMUP_S)
-        return shares(dict(zip(("router", "forwarder", "site a", "site b"), (p.pid for p in procs), strict=True)),
-                      WINDOW_S)
+        cpu = shares(dict(zip(("router", "forwarder", "site a", "site b"), (p.pid for p in procs), strict=True)),
+                     WINDOW_S)
+        with client(ep) as s:
+            lat = ages_ms(s, "b/in", LATENCY_S, "double")
+        loops = [json.loads(p.communicate(timeout=30)[0].strip().splitlines()[-1]) for p in procs[2:]]
+        return {"cpu": cpu, "latency_ms": lat, "loops": dict(zip(("site a", "site b"), loops, strict=True))}
     finally:
         stop(procs)
 
 
-def demo(*extra: str) -> dict[str, float]:
-    """CPU of every process of ``teleop demo`` with ``extra`` flags (``--headless``, or none: with
-    the web UI, no browser attached)."""
-    proc = subprocess.Popen([sys.executable, "-m", "teleop_lab.shared.cli", "demo", *extra, "--port", str(free_port()),
-                             "--web-port", str(free_port())], cwd=ROOT, stdout=subprocess.PIPE,
+def demo(*extra: str) -> dict:
+    """CPU, loops, latency and delay error of ``teleop demo`` with ``extra`` flags (module docstring, 2-3)."""
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "teleop_lab.shared.cli", "demo", *extra, "--delay", "0",
+                             "--port", str(port), "--web-port", str(free_port())], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, start_new_session=True)
     try:
         for line in proc.stdout:  # type: ignore[union-attr]
             if "all services up" in line:
                 break
-        time.sleep(WARMUP_S)
-        pids = children(proc.pid) | {"demo (supervisor)": proc.pid}
-        return shares(pids, WINDOW_S)
+        else:
+            raise RuntimeError("the demo stopped before its services were up")
+        with client(f"tcp/127.0.0.1:{port}") as s:
+            stats = live.StatsRecorder()
+            sub = s.declare_subscriber(K.all_stats, stats)
+            time.sleep(WARMUP_S)
+            pids = children(proc.pid) | {"demo (supervisor)": proc.pid}
+            t0 = time.time()
+            cpu = shares(pids, WINDOW_S)
+            t1 = time.time()
+            loops = {n: live.loop_summary([w for w in stats.get(n) if t0 <= w["loop"]["t"] <= t1], skip=0)
+                     for n in ("master", "slave")}
+            sub.undeclare()
+            lat = ages_ms(s, K.link_master_state, LATENCY_S, "header")
+            errors = {}
+            for T in DELAYS:
+                reply = next(iter(s.get(K.netem_config, payload=json.dumps({"delay": T}), timeout=5.0)))
+                if reply.ok is None:
+                    raise RuntimeError(f"netem refused delay {T}: {reply.err.payload.to_string()}")
+                time.sleep(T + 1.0)  # let what was sent before the change drain
+                errors[T] = ages_ms(s, K.link_master_state, DELAY_WINDOW_S, "header") - T * 1e3 - pct(lat, 50)
+        return {"cpu": cpu, "loops": loops, "latency_ms": lat, "delay_error_ms": errors}
     finally:
         proc.terminate()
         try:
@@ -137,44 +249,83 @@ def machine() -> str:
             f"eclipse-zenoh {version('eclipse-zenoh')}")
 
 
+def verdict(value: float, aim: float, unit: str = "") -> str:
+    """``≤ aim: met``, or by how much it is not."""
+    if value != value:
+        return "not measured"
+    return f"≤ {aim:g}{unit}: " + ("met" if value <= aim else f"**not met** (× {value / aim:.1f})")
+
+
+def report(fl: dict, runs: dict[str, dict], load0: float, load1: float, took: float) -> str:
+    site_cpu = (fl["cpu"]["site a"] + fl["cpu"]["site b"]) / 2
+    fl_over = sum(lp["overruns"] for lp in fl["loops"].values()) / sum(lp["ticks"] for lp in fl["loops"].values())
+    fl_p99 = max(lp["p99_ms"] for lp in fl["loops"].values())
+    fl_lat = pct(fl["latency_ms"], 50)
+    cores = os.cpu_count() or 1
+    rows = ["# Services against the floor (`bench/services_cpu.py`)", "",
+            f"Machine: {machine()}. Load average (1 min) {load0:.1f} at the start, {load1:.1f} at the end; the run "
+            f"took {took:.0f} s. CPU: a share of one core over {WINDOW_S:g} s after {WARMUP_S:g} s of warm-up; "
+            "loops: the sites' own statistics over the same window; latencies: arrival at a client of the same "
+            "router minus the sender's stamp.", "",
+            "## The floor", "",
+            "| process | CPU (cores) | overruns | period p99 (ms) |", "|---|---|---|---|"]
+    for n, v in fl["cpu"].items():
+        lp = fl["loops"].get(n)
+        rows.append(f"| {n} | {v:.3f} | " + (f"{lp['overruns'] / lp['ticks']:.2%} | {lp['p99_ms']:.3f} |" if lp
+                                             else "– | – |"))
+    lat = fl["latency_ms"]
+    rows += ["", f"One-way latency site a → router → forwarder → router → here: p50 {fl_lat:.3f} ms, p99 "
+             f"{pct(lat, 99):.3f} ms (n = {lat.size}).", ""]
+    aims = {"master": 2.0, "slave": 2.0, "netem": 2.5, "demo (supervisor)": 0.3}
+    for title, run in runs.items():
+        ref = {"master": site_cpu, "slave": site_cpu, "netem": fl["cpu"]["forwarder"], "router": fl["cpu"]["router"],
+               "demo (supervisor)": site_cpu}
+        total = sum(run["cpu"].values())
+        rows += [f"## {title}", "", "| process | CPU (cores) | floor it is held against | ratio | aim |",
+                 "|---|---|---|---|---|"]
+        for n, v in run["cpu"].items():
+            r = ref.get(n)
+            against = {"netem": "forwarder", "router": "router"}.get(n, "minimal site")
+            if r:
+                aim = f"{verdict(v / r, aims[n])}" if n in aims else "–"
+                rows.append(f"| {n} | {v:.3f} | {against} ({r:.3f}) | {v / r:.2f}× | {aim} |")
+            else:
+                rows.append(f"| {n} | {v:.3f} | – | – | – |")
+        rows += ["", "| loop | overruns | floor's | period p99 (ms) | floor's | ratio | rate (Hz) |",
+                 "|---|---|---|---|---|---|---|"]
+        for n, lp in run["loops"].items():
+            if not lp.get("windows"):
+                rows.append(f"| {n} | no statistics in the window | | | | | |")
+                continue
+            rows.append(f"| {n} | {lp['overrun_rate']:.2%} ({verdict(lp['overrun_rate'] * 100, 0.5, ' %')}) | "
+                        f"{fl_over:.2%} | {lp['p99_ms']:.3f} ({verdict(lp['p99_ms'], 1.5, ' ms')}) | {fl_p99:.3f} | "
+                        f"{lp['p99_ms'] / fl_p99:.2f}× | {lp['rate_hz']:.0f} |")
+        a = run["latency_ms"]
+        a50 = pct(a, 50)
+        rows += ["", f"One-way latency master → netem (T = 0) → here: p50 {a50:.3f} ms, p99 {pct(a, 99):.3f} ms "
+                 f"(n = {a.size}); against the forwarder's p50: **{a50 / fl_lat:.2f}×** "
+                 f"({verdict(a50 / fl_lat, 1.3)}).", "",
+                 "| delay T | error p50 (ms) | error p99 (ms) | error max (ms) | n | aim p99 |",
+                 "|---|---|---|---|---|---|"]
+        for T, e in run["delay_error_ms"].items():
+            rows.append(f"| {T:g} s | {pct(e, 50):+.3f} | {pct(e, 99):+.3f} | {e.max():+.3f} | {e.size} | "
+                        f"{verdict(abs(pct(e, 99)), 0.5, ' ms')} |")
+        rows += ["", f"The whole demo: {total:.2f} cores of the machine's {cores}"
+                 + (f" (aim ≤ 0.6: {'met' if total <= 0.6 else 'not met'})." if "headless" in title else ".")]
+        if total >= 0.9 * cores:
+            rows.append(f"Its processes took {total / cores:.0%} of the machine (≥ 90 %: saturated), so their "
+                        "figures are what each process got, not what it asked for.")
+        rows.append("")
+    return "\n".join(rows)
+
+
 def main() -> None:
     load0, t0 = os.getloadavg()[0], time.monotonic()
     fl = floor()
-    dm = demo("--headless")
-    dw = demo()
-    load1 = os.getloadavg()[0]
-    site_floor = (fl["site a"] + fl["site b"]) / 2
-    ref = {"master": site_floor, "slave": site_floor, "netem": fl["forwarder"], "router": fl["router"],
-           "demo (supervisor)": site_floor}
-    aims = {"master": 2.0, "slave": 2.0, "netem": 2.5, "demo (supervisor)": 0.3}
-    rows = ["# Services' CPU against the floor (`bench/services_cpu.py`)", "",
-            f"Machine: {machine()}. Load average (1 min) {load0:.1f} at the start, {load1:.1f} at the end; "
-            f"run took {time.monotonic() - t0:.0f} s. Each figure: CPU over {WINDOW_S:g} s, after {WARMUP_S:g} s "
-            "of warm-up, as a share of one core.", "",
-            "| floor process | CPU (cores) |", "|---|---|"]
-    rows += [f"| {n} | {v:.3f} |" for n, v in fl.items()]
-    for title, run in (("`teleop demo --headless`", dm), ("`teleop demo` with the web UI (no browser)", dw)):
-        rows += ["", f"| {title} process | CPU (cores) | floor it is held against | ratio | aim |",
-                 "|---|---|---|---|---|"]
-        for n, v in run.items():
-            r = ref.get(n)
-            against = {"netem": "forwarder", "router": "router"}.get(n, "minimal site")
-            aim = aims.get(n)
-            ratio = f"{v / r:.2f}×" if r else "–"
-            verdict = "–" if aim is None or not r else (f"≤ {aim:g}×: " + ("met" if v / r <= aim else "not met"))
-            rows.append(f"| {n} | {v:.3f} | {against} ({r:.3f}) | {ratio} | {verdict} |" if r else
-                        f"| {n} | {v:.3f} | – | – | – |")
-    total, total_web = sum(dm.values()), sum(dw.values())
-    rows += ["", f"The whole headless demo: {total:.2f} cores (aim ≤ 0.6: {'met' if total <= 0.6 else 'not met'}); "
-             f"with the web UI: {total_web:.2f} cores of the machine's {os.cpu_count()}."]
-    cores = os.cpu_count() or 1
-    if total_web >= 0.9 * cores:
-        rows.append(f"With the web UI the processes took {total_web / cores:.0%} of the machine (≥ 90 %: saturated), "
-                    "so its figures are what each process got, not what it asked for: its ratios are not judged "
-                    "against the aims' meaning (a starved process looks cheap).")
-    text = "\n".join(rows) + "\n"
+    runs = {"`teleop demo --headless`": demo("--headless"), "`teleop demo` with the web UI (no browser)": demo()}
+    text = report(fl, runs, load0, os.getloadavg()[0], time.monotonic() - t0)
     print(text)
-    (ROOT / "docs" / "bench-cpu.md").write_text(text)
+    (ROOT / "docs" / "benchmarks.md").write_text(text)
 
 
 if __name__ == "__main__":

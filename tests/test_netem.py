@@ -148,7 +148,7 @@ def test_constant_delay_250ms(netem: Netem) -> None:
     assert any(w["master/state"]["wake_late_ms"]["p50"] is not None for w in windows), windows
     holds = [w["master/state"]["hold_ms"]["p50"] for w in windows]
     assert all(h >= 250 for h in holds), holds  # the proxy's own clock: never released early either
-    # How close to 250 ms, on this host, is bench/services_latency.py's to measure, not this test's.
+    # How close to 250 ms, on this host, is bench/services_cpu.py's to measure, not this test's.
     print(f"\nmaster->link age ms: p50 {np.median(age):.3f} max {age.max():.3f}; netem hold p50 per window {holds}")
 
 

@@ -59,7 +59,7 @@ class TickQueue:
     """Every payload of a 1 kHz stream, for a tick to take: Zenoh keeps them in a ``RingChannel``
     (a Rust queue; no Python runs per message), and :meth:`drain` empties it.
 
-    Costs a site a fraction of what a Python callback per message does (docs/bench-cpu.md). The
+    A minimal 1 kHz service took 11–13 % of a core so, 18 % with a Python callback subscriber. The
     arrival time of what a drain returns is the drain's own (the tick that reads it: at most one
     period after the message came). Beyond ``capacity`` held payloads Zenoh drops the oldest; a site
     sees that as a gap in ``seq``.
