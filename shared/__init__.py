@@ -4,15 +4,41 @@ Numba's cache checks only the source file of the function it compiled, not the f
 functions it calls: a site step compiled before a change to a block's equation would be loaded
 after it, unchanged. So, unless ``NUMBA_CACHE_DIR`` is set (the Docker image sets it; its sources
 never change), the compiled code is cached under a folder named by a hash of every source file it
-can be made of (``~/.cache/teleop-lab/numba/<hash>``): a changed file means a new folder and a
-fresh compile. This runs before any module here imports numba, which reads the variable then.
+can be made of (``~/.cache/teleop-lab/numba/<hash>``: the site step, the blocks and what they
+import from this package): a change to one of them means a new folder and a fresh compile; a change
+elsewhere (the scenario loader, the CLI) keeps the cache. This runs before any module here
+imports numba, which reads the variable then.
 """
 
 from __future__ import annotations
 
 import hashlib
 import os
+import re
 from pathlib import Path
+
+#: Where compiled code lives: the site step and the blocks; the hash also takes in every module of
+#: this package that they import (transitively), since numba freezes the globals it reads from them.
+_COMPILED = ("site_step.py", "blocks/*.py")
+_IMPORT = re.compile(r"^\s*from teleop_lab\.shared(?:\.([\w.]+))? import ([\w, ]+)", re.M)
+
+
+def _compiled_sources(here: Path) -> list[Path]:
+    """The compiled modules and the package modules they import, transitively."""
+    todo = [p for pattern in _COMPILED for p in here.glob(pattern)]
+    seen: set[Path] = set()
+    while todo:
+        path = todo.pop()
+        if path in seen or not path.is_file():
+            continue
+        seen.add(path)
+        for module, names in _IMPORT.findall(path.read_text()):
+            base = here.joinpath(*module.split(".")) if module else here
+            if base.with_suffix(".py").is_file():
+                todo.append(base.with_suffix(".py"))
+            else:  # ``from teleop_lab.shared[.pkg] import a, b``: modules of a package
+                todo += [base / f"{name.strip()}.py" for name in names.split(",")]
+    return sorted(seen)
 
 
 def _numba_cache_dir() -> None:
@@ -20,8 +46,8 @@ def _numba_cache_dir() -> None:
         return
     here = Path(__file__).resolve().parent
     digest = hashlib.sha256()
-    for path in sorted([*here.glob("*.py"), *here.glob("blocks/*.py")]):
-        digest.update(path.name.encode())
+    for path in _compiled_sources(here):
+        digest.update(path.relative_to(here).as_posix().encode())
         digest.update(path.read_bytes())
     os.environ["NUMBA_CACHE_DIR"] = str(Path.home() / ".cache" / "teleop-lab" / "numba" / digest.hexdigest()[:16])
 

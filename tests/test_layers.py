@@ -159,3 +159,23 @@ def test_the_check_sees_a_cycle_within_a_layer() -> None:
     factory, sites = f"{NAMESPACE}.shared.factory", f"{NAMESPACE}.shared.sites"
     g[factory] = g[factory] | {sites}
     assert [factory, sites] in cycles(g)
+
+
+def test_the_compile_cache_key_covers_what_compiled_code_imports() -> None:
+    """The numba cache folder is named by a hash of the compiled modules and what they import
+    (shared/__init__.py): that set must be the import graph's closure, or an edit to a block could
+    load stale compiled code."""
+    import teleop_lab.shared as shared
+
+    g, known = graph(), modules()
+    here = ROOT / "shared"
+    start = [n for n, p in known.items() if p.parent == here / "blocks" or p == here / "site_step.py"]
+    closure, todo = set(), list(start)
+    while todo:
+        name = todo.pop()
+        if name not in closure:
+            closure.add(name)
+            todo += sorted(g[name])
+    hashed = {p.resolve() for p in shared._compiled_sources(Path(shared.__file__).resolve().parent)}
+    assert {known[n].resolve() for n in closure} <= hashed, "modules compiled code imports, missing from the key"
+    assert here / "scenario.py" not in hashed and here / "cli" / "demo.py" not in hashed
