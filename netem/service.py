@@ -144,7 +144,11 @@ class Direction:
                 self._put.append(time.monotonic() - t0)
             with self._cond:
                 self._releasing = False
-                self._cond.notify()
+                # Only if something came in meanwhile: the release thread has nothing else to learn
+                # here, and waking it for every forwarded message cost a thread switch each (at
+                # T = 0, 1.6x a minimal forwarder's CPU instead of ~1.1x).
+                if len(self.line):
+                    self._cond.notify()
 
     def stop(self) -> None:
         with self._cond:
