@@ -32,7 +32,7 @@ SCENARIO = "paper-2dof-sine"
 def lockstep_ms(delay: float, duration: float) -> float:
     """Wall-clock ms a step of ``teleop demo --lockstep`` (its own figure, from first to last step)."""
     out = subprocess.run([sys.executable, "-m", "teleop_lab.shared.cli",
-                          "demo", "--lockstep", "--headless", "--port", "0",
+                          "demo", "--lockstep", "--headless", "--router-port", "0",
                           "--scenario", SCENARIO, "--delay", repr(delay), "--duration", repr(duration)],
                          cwd=ROOT, capture_output=True, text=True, timeout=600)
     m = re.search(r"steps in [0-9.]+ s of wall time, ([0-9.]+) ms a step", out.stdout)

@@ -206,7 +206,7 @@ def demo(*extra: str) -> dict:
     """CPU, loops, latency and delay error of ``teleop demo`` with ``extra`` flags (module docstring, 2-3)."""
     port = free_port()
     proc = subprocess.Popen([sys.executable, "-m", "teleop_lab.shared.cli", "demo", *extra, "--delay", "0",
-                             "--port", str(port), "--web-port", str(free_port())], cwd=ROOT, stdout=subprocess.PIPE,
+                             "--router-port", str(port), "--web-port", str(free_port())], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, start_new_session=True)
     try:
         for line in proc.stdout:  # type: ignore[union-attr]

@@ -31,6 +31,7 @@ from teleop_lab.netem.lockstep import LockstepDirection, ProxyClock
 from teleop_lab.shared.blocks.channel import ChannelParams, DelayLine, direction
 from teleop_lab.shared.codec import DecodeError, DropCounter, peek_header
 from teleop_lab.shared.config import parse_object
+from teleop_lab.shared.scenario_flags import PlainHelpFormatter
 from teleop_lab.shared.transport.keys import Keys
 from teleop_lab.shared.transport.lockstep import add_clock_argument, clock_from
 from teleop_lab.shared.transport.publish import declare_control_publisher
@@ -38,6 +39,7 @@ from teleop_lab.shared.transport.rtloop import ms_summary
 from teleop_lab.shared.transport.zenoh_cli import (
     add_zenoh_arguments,
     config_from_args,
+    init_zenoh_log,
     install_stop_handlers,
     keys_from_args,
 )
@@ -259,8 +261,34 @@ def _run_defaults(args: argparse.Namespace) -> tuple[int, float]:
     return (seed if args.seed is None else args.seed), (dt if args.dt is None else args.dt)
 
 
+#: After its subscribers are undeclared, how long the proxy lets samples already in flight to it arrive.
+DRAIN_S = 0.1
+
+
+def close_inputs(*owners: object) -> None:
+    """Undeclare every subscriber and queryable ``owners`` hold, then let what is in flight land.
+
+    Why: closing a session while the sites still publish to it (``teleop demo`` stops every
+    service at once) made Zenoh log ``ERROR ... zenoh::api::session: Received Data for unknown
+    expr_id`` for samples that arrived after the close had dropped the key expressions they
+    referred to (3 of 4 stops, reproduced). Undeclared first, the router and the peers stop routing
+    to the proxy, so nothing arrives during the close.
+    """
+    for owner in owners:
+        if owner is None:
+            continue
+        for value in list(vars(owner).values()):
+            if isinstance(value, zenoh.Subscriber | zenoh.Queryable):
+                try:
+                    value.undeclare()
+                except zenoh.ZError:  # already undeclared
+                    pass
+    time.sleep(DRAIN_S)
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="teleop netem", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="teleop netem", description=__doc__.splitlines()[0],
+                                     formatter_class=PlainHelpFormatter)
     parser.add_argument("--delay", type=float, default=None, help="one-way delay in s (env TELEOP_DELAY; 0)")
     parser.add_argument("--jitter", type=float, default=0.0, help="extra uniform delay in [0, jitter] s")
     parser.add_argument("--loss", type=float, default=0.0, help="drop probability in [0, 1]")
@@ -298,7 +326,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     stop = threading.Event()
     install_stop_handlers(stop)
-    zenoh.init_log_from_env_or("error")
+    init_zenoh_log("error")
     with zenoh.open(conf) as session:
         netem = Netem(session, args.prefix, params, clock)
         if clock == "lockstep":
@@ -324,6 +352,7 @@ def main(argv: list[str] | None = None) -> int:
                 d.stop()
             for t in threads:
                 t.join()
+            close_inputs(netem, *netem.dirs.values(), netem.clock)
     log.info("stopped")
     return 0
 

@@ -8,7 +8,6 @@ crossed the channel, and writes ``metrics.json``, ``timeseries.npz`` and the fig
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -28,7 +27,7 @@ from teleop_lab.shared.loop import Teleop, build
 from teleop_lab.shared.record.experiment_record import write_experiment_record
 from teleop_lab.shared.results import Result, SimulationError, jsonable
 from teleop_lab.shared.scenario import Scenario, ScenarioError, load
-from teleop_lab.shared.scenario_flags import add_override_flags, overrides_from
+from teleop_lab.shared.scenario_flags import add_override_flags, out_dir_problem, overrides_from, parser
 
 # Re-exported: what a caller of ``run`` needs, in one import.
 __all__ = ["Result", "SimulationError", "jsonable", "main", "run", "run_metrics", "summary_line", "write"]
@@ -104,11 +103,14 @@ def write(result: Result, out: Path) -> list[Path]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="teleop experiment", description="Run a scenario in process.")
+    ap = parser("teleop experiment", "Run a scenario in process, on a simulated clock.")
     add_override_flags(ap)
     ap.add_argument("--out", required=True, type=Path, help="folder for metrics.json, timeseries.npz, figures")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
+    if problem := out_dir_problem(args.out):
+        print(f"error: --out {args.out}: {problem}", file=sys.stderr)
+        return 2
     try:
         scenario = load(args.scenario, overrides_from(args))
         result = run(scenario=scenario, progress=not args.no_progress and sys.stderr.isatty(), keep_messages=True)
@@ -118,7 +120,11 @@ def main(argv: list[str] | None = None) -> int:
     except SimulationError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    write(result, args.out)
+    try:
+        write(result, args.out)
+    except OSError as exc:  # the folder could not be made after all (the check above cannot see all)
+        print(f"error: --out {args.out}: cannot write ({exc.strerror or exc}); nothing written", file=sys.stderr)
+        return 2
     print(summary_line(scenario.name, result.metrics))
     print(f"wrote {args.out}/metrics.json, timeseries.npz and figures (positions.png, velocities.png, ...)")
     return 0

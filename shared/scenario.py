@@ -26,12 +26,64 @@ from teleop_lab.shared.constraints import Check, NonNeg, Positive
 
 
 class ScenarioError(ValueError):
-    """A scenario that cannot run: ``field = value: reason``."""
+    """A scenario that cannot run: ``field = value: reason``.
+
+    One error may hold several mistakes (:meth:`of`): a file with two wrong fields is reported
+    whole, in one line, so that a user fixes both at once. ``path``, ``value`` and ``reason`` are
+    the first mistake's; ``errors`` lists every one (itself alone for a single mistake).
+    """
 
     def __init__(self, path: str, value: Any, reason: str) -> None:
-        super().__init__(f"{path} = {value!r}: {reason}")
+        # A key with a newline or another control character is shown escaped: the message stays one line.
+        shown = path if path.isprintable() else repr(path)[1:-1]
+        super().__init__(f"{shown} = {value!r}: {reason}")
         self.path, self.value, self.reason = path, value, reason
+        self.errors: list[ScenarioError] = [self]
 
+    @classmethod
+    def of(cls, errors: list[ScenarioError]) -> ScenarioError:
+        """One error holding every mistake of ``errors`` (flattened), in the order found.
+
+        Args:
+            errors: At least one error; an error that already holds several contributes each.
+        """
+        flat = [e for err in errors for e in err.errors]
+        if len(flat) == 1:
+            return flat[0]
+        first = flat[0]
+        combined = cls(first.path, first.value, first.reason)
+        combined.errors = flat
+        combined.args = (f"{len(flat)} mistakes: " + "; ".join(str(e) for e in flat),)
+        return combined
+
+
+class _Mistakes:
+    """Collects the :class:`ScenarioError` of each of several independent checks, to raise them at once."""
+
+    def __init__(self) -> None:
+        self.errors: list[ScenarioError] = []
+
+    def check(self, fn: Any, *args: Any) -> Any:
+        """``fn(*args)``, or None with its error kept if it raised :class:`ScenarioError`."""
+        try:
+            return fn(*args)
+        except ScenarioError as exc:
+            self.errors.append(exc)
+            return None
+
+    def add(self, error: ScenarioError) -> None:
+        self.errors.append(error)
+
+    def raise_any(self) -> None:
+        if self.errors:
+            raise ScenarioError.of(self.errors)
+
+
+#: The control laws (``Scenario.controller``) and the slave's estimators (``ObserverConfig.kind``).
+Controller = Literal["ismc", "ismc-fd", "pd", "wave", "tdpa"]
+ObserverKind = Literal["super-twisting", "finite-difference"]
+CONTROLLERS: tuple[str, ...] = typing.get_args(Controller)
+OBSERVER_KINDS: tuple[str, ...] = typing.get_args(ObserverKind)
 
 # A gain matrix: a scalar (times I), a diagonal (list), or a full matrix (list of lists).
 MatrixSpec = float | tuple[float, ...] | tuple[tuple[float, ...], ...]
@@ -109,7 +161,7 @@ class ObserverConfig:
             recover from a restart while the slave moves).
     """
 
-    kind: Literal["super-twisting", "finite-difference"] = "super-twisting"
+    kind: ObserverKind = "super-twisting"
     lam: tuple[Positive, ...] = (30.0, 75.0, 130.0)
     alpha: tuple[Positive, ...] = (250.0, 150.0, 200.0)
     bounds: tuple[Positive, Positive, Positive] = (20.0, 1000.0, 10000.0)
@@ -196,7 +248,7 @@ class Scenario:
     duration: Positive = 10.0
     dt: Annotated[float, Check(gt=0.0, le=0.01)] = 0.001
     seed: int = 0
-    controller: Literal["ismc", "ismc-fd", "pd", "wave", "tdpa"] = "ismc"
+    controller: Controller = "ismc"
     feedforward: Literal["exact", "paper"] = "exact"
     llewellyn_band_hz: Positive = 10.0
     channel: ChannelConfig = ChannelConfig()
@@ -257,7 +309,8 @@ def load(name_or_path: str, overrides: dict[str, Any] | None = None) -> Scenario
     ``overrides`` are dotted keys (``{"channel.delay": 0.25}``) applied last, as the CLI does.
 
     Raises:
-        ScenarioError: the first field that is wrong, with its value and why.
+        ScenarioError: every field that is wrong (in the file and in ``overrides``), each with its
+            value and why, in one error.
     """
     data, path = _read_toml(name_or_path)
     seen = {name_or_path}
@@ -268,16 +321,21 @@ def load(name_or_path: str, overrides: dict[str, Any] | None = None) -> Scenario
         seen.add(base_name)
         base, _ = _read_toml(base_name)
         data = _merge(base, data)
+    mistakes = _Mistakes()
     for dotted, value in (overrides or {}).items():
         node = data
         *parents, leaf = dotted.split(".")
         for i, key in enumerate(parents):
             node = node.setdefault(key, {})
             if not isinstance(node, dict):  # e.g. `channel = 5` in the file and --delay on the command line
-                raise ScenarioError(".".join(parents[: i + 1]), node, f"must be a table (to set {dotted})")
-        node[leaf] = value
+                mistakes.add(ScenarioError(".".join(parents[: i + 1]), node, f"must be a table (to set {dotted})"))
+                break
+        else:
+            node[leaf] = value
     data.setdefault("name", path.stem if path else name_or_path)
-    scenario = _convert(Scenario, data, "")
+    # The file's and the overrides' mistakes together: a user fixes them all in one go.
+    scenario = mistakes.check(_convert, Scenario, data, "")
+    mistakes.raise_any()
     if path is not None:
         scenario = dataclasses.replace(scenario, source=str(path.resolve()))
     return scenario
@@ -295,14 +353,16 @@ def replace_tables(scenario: Scenario, data: dict[str, Any]) -> Scenario:
         ScenarioError: naming the field, as for a file; ``scenario`` is unchanged.
     """
     hints, names = _fields_of(Scenario)
-    changes = {}
+    changes, mistakes = {}, _Mistakes()
     for table, values in data.items():
         if table not in names:
-            raise ScenarioError(table, values, f"unknown key (known: {', '.join(sorted(names))})")
+            mistakes.add(ScenarioError(table, values, f"unknown key (known: {', '.join(sorted(names))})"))
+            continue
         current = getattr(scenario, table)
         if isinstance(values, dict) and dataclasses.is_dataclass(current):
             values = {**_lists(dataclasses.asdict(current)), **values}
-        changes[table] = _convert(hints[table], values, table)
+        changes[table] = mistakes.check(_convert, hints[table], values, table)
+    mistakes.raise_any()
     return dataclasses.replace(scenario, **changes)
 
 
@@ -332,10 +392,13 @@ def _convert_plain(tp: Any, value: Any, where: str) -> Any:
         if not isinstance(value, dict):
             raise ScenarioError(label, value, "must be a table")
         hints, names = _fields_of(tp)
-        for key in value:
+        mistakes, kwargs = _Mistakes(), {}
+        for key, v in value.items():
             if key not in names:
-                raise ScenarioError(_join(where, key), value[key], f"unknown key (known: {', '.join(sorted(names))})")
-        kwargs = {k: _convert(hints[k], v, _join(where, k)) for k, v in value.items()}
+                mistakes.add(ScenarioError(_join(where, key), v, f"unknown key (known: {', '.join(sorted(names))})"))
+            else:
+                kwargs[key] = mistakes.check(_convert, hints[key], v, _join(where, key))
+        mistakes.raise_any()  # every field of the table checked before any is reported
         return tp(**kwargs)
     if tp is MatrixSpec:
         return _matrix_spec(value, label)
@@ -349,10 +412,14 @@ def _convert_plain(tp: Any, value: Any, where: str) -> Any:
         if not isinstance(value, list | tuple):
             raise ScenarioError(label, value, "must be a list")
         if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_convert(args[0], v, f"{label}[{i}]") for i, v in enumerate(value))
-        if len(value) != len(args):
+            args = (args[0],) * len(value)
+        elif len(value) != len(args):
             raise ScenarioError(label, value, f"must have {len(args)} elements")
-        return tuple(_convert(a, v, f"{label}[{i}]") for i, (a, v) in enumerate(zip(args, value, strict=True)))
+        mistakes = _Mistakes()
+        out = tuple(mistakes.check(_convert, a, v, f"{label}[{i}]") for i, (a, v) in enumerate(zip(args, value,
+                                                                                                  strict=True)))
+        mistakes.raise_any()
+        return out
     if origin in (types.UnionType, typing.Union):
         raise TypeError(f"unsupported union at {label}")
     if tp is bool:
@@ -410,9 +477,11 @@ def _apply_check(check: Check, value: Any, label: str) -> None:
         _bound(check, lowest, label, [list(r) for r in value], " (its smallest eigenvalue)",
                "positive definite" if check.gt == 0 else None)
         return
+    mistakes = _Mistakes()
     for i, v in enumerate(value) if isinstance(value, tuple) else [(None, value)]:
         if isinstance(v, float | int) and not isinstance(v, bool):
-            _bound(check, v, label if i is None else f"{label}[{i}]", v, "", None)
+            mistakes.check(_bound, check, v, label if i is None else f"{label}[{i}]", v, "", None)
+    mistakes.raise_any()
 
 
 def _bound(check: Check, v: float, label: str, shown: Any, what: str, name: str | None) -> None:

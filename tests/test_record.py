@@ -202,7 +202,7 @@ def test_lockstep_record_holds_every_message_of_the_experiments_record(tmp_path:
     """``teleop demo --lockstep --record`` against ``teleop experiment``: the same messages, every field,
     bit for bit (the records' JSON writes floats in their shortest exact form), and every step once."""
     demo = subprocess.run([sys.executable, "-m", "teleop_lab.shared.cli",
-                           "demo", "--headless", "--lockstep", "--port", "0",
+                           "demo", "--headless", "--lockstep", "--router-port", "0",
                            "--duration", "1.5", "--record", str(tmp_path / "live.mcap")],
                           cwd=ROOT, capture_output=True, text=True, timeout=240)
     assert demo.returncode == 0, demo.stdout[-3000:]

@@ -187,7 +187,7 @@ def _on_port(port: int) -> list[int]:
 
 def _demo(port: int, *args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "teleop_lab.shared.cli",
-                           "demo", "--headless", "--port", str(port), *args],
+                           "demo", "--headless", "--router-port", str(port), *args],
                           cwd=ROOT, capture_output=True, text=True, timeout=180)
 
 
@@ -220,8 +220,8 @@ def test_demo_headless_duration(tmp_path: Path) -> None:
 
 def test_demo_stops_on_sigterm(tmp_path: Path) -> None:
     port = free_port()
-    demo = subprocess.Popen([sys.executable, "-m", "teleop_lab.shared.cli", "demo", "--headless", "--port", str(port)],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    demo = subprocess.Popen([sys.executable, "-m", "teleop_lab.shared.cli", "demo", "--headless", "--router-port",
+                             str(port)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         # next() on a generator stops at the first matching line; a list would read to EOF, i.e. forever.
         seen = next((line for line in demo.stdout  # type: ignore[union-attr]

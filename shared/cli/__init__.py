@@ -7,9 +7,12 @@ lazily so that ``teleop stability`` does not pay for importing Zenoh or viser.
 from __future__ import annotations
 
 import importlib
+import importlib.metadata
 import logging
 import os
+import subprocess
 import sys
+from pathlib import Path
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "experiment": ("teleop_lab.shared.experiment", "run a scenario in process on a simulated clock"),
@@ -34,18 +37,40 @@ OPTIONAL = {"matplotlib": "teleop-lab[analysis]"}
 LONG_RUNNING = {"master", "slave", "netem", "router", "web", "record", "replay"}
 
 
+def version() -> str:
+    """``teleop-lab <version>``, plus the git commit when the code runs from a checkout."""
+    try:
+        text = f"teleop-lab {importlib.metadata.version('teleop-lab')}"
+    except importlib.metadata.PackageNotFoundError:  # run from a tree that was never installed
+        text = "teleop-lab (not installed)"
+    root = Path(__file__).resolve().parents[2]  # shared/cli/__init__.py -> the repository's top
+    if (root / ".git").exists():
+        try:
+            commit = subprocess.run(["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"], capture_output=True,
+                                    text=True, timeout=5).stdout.strip()
+        except (OSError, subprocess.TimeoutExpired):  # no git on the host: the version alone
+            commit = ""
+        if commit:
+            text += f" (git {commit})"
+    return text
+
+
 def _usage() -> str:
-    lines = ["usage: teleop COMMAND [options]", "", "commands:"]
+    lines = ["usage: teleop [--version] COMMAND [options]", "", "commands:"]
     lines += [f"  {name:<11} {help_}" for name, (_, help_) in COMMANDS.items()]
     lines += ["", "teleop COMMAND --help for the options of one command."]
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``teleop COMMAND ...``: run one command; its exit status (2: a usage or input error)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())
         return 0 if argv else 2
+    if argv[0] in ("-V", "--version"):
+        print(version())
+        return 0
     name, rest = argv[0], argv[1:]
     if name not in COMMANDS:
         print(f"teleop: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)

@@ -21,14 +21,17 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 import msgspec
 import zenoh
 
 from teleop_lab.shared.analysis.series import Recorder
+from teleop_lab.shared.cli.records import unwritable
 from teleop_lab.shared.loop import warm_up
 from teleop_lab.shared.messages import MasterState, SlaveState, SlaveTruth
 from teleop_lab.shared.scenario import Scenario, ScenarioError, load
+from teleop_lab.shared.scenario_flags import parser as plain_parser
 from teleop_lab.shared.transport import live_metrics as live
 from teleop_lab.shared.transport.keys import Keys
 from teleop_lab.shared.transport.lockstep import SeqStream
@@ -47,9 +50,17 @@ def say(name: str, text: str) -> None:
 
 
 def pick_port(port: int) -> int:
-    """``port`` if it is free on 127.0.0.1, else a free one chosen by the kernel."""
+    """``port`` if no socket listens on it on 127.0.0.1, else a free one chosen by the kernel.
+
+    The probe sets ``SO_REUSEADDR``, as the router's listener does (tokio's, on Unix): the
+    connections of a demo stopped a moment ago linger in TIME-WAIT on the port for a minute, and
+    without it they alone made the probe move a restarted demo off 7447, where every documented
+    ``-e tcp/127.0.0.1:7447`` command then reached nothing. A port some socket really listens on is
+    still refused: Linux never lets two sockets bind the same address while one listens.
+    """
     for candidate in (port, 0):
         with socket.socket() as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             try:
                 s.bind(("127.0.0.1", candidate))
                 return s.getsockname()[1]
@@ -113,8 +124,12 @@ def stop_all(children: list[Child]) -> None:
         c.forwarder.join(0.3)
 
 
+#: Seconds the demo waits for its services' liveliness tokens (:func:`wait_ready`).
+READY_S = 90.0
+
+
 def wait_ready(session: zenoh.Session, keys: Keys, names: set[str], children: list[Child],
-               stop: threading.Event, timeout: float = 90.0) -> set[str]:
+               stop: threading.Event, timeout: float = READY_S) -> set[str]:
     """Wait until every service in ``names`` has declared its liveliness token; returns the missing.
 
     A few seconds on an idle machine (importing Pinocchio and building the sites); on a crowded
@@ -168,35 +183,81 @@ def print_summary(s: dict, scenario: str, delay: float, seconds: float) -> None:
                     f"{lp.get('p99_ms', float('nan')):.3f} ms, overruns {lp.get('overrun_rate', float('nan')):.1%}")
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="teleop demo", description=__doc__.splitlines()[0])
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    """The demo's flags (``--port``, the deprecated name of ``--router-port``, hidden)."""
+    ap = plain_parser("teleop demo", __doc__.splitlines()[0])
     ap.add_argument("--scenario", default="paper-2dof-sine", help="built-in name or TOML (default: %(default)s)")
     ap.add_argument("--delay", type=float, help="one-way delay in s (default: the scenario's)")
     ap.add_argument("--duration", type=float, help="stop after S seconds and print a summary")
     ap.add_argument("--headless", action="store_true", help="no web UI")
-    ap.add_argument("--port", type=int, default=7447, help="router port on 127.0.0.1 (busy: a free one)")
-    ap.add_argument("--web-port", type=int, default=8080, help="web UI port (busy: the next free one)")
+    ap.add_argument("--router-port", type=int, default=None, metavar="PORT",
+                    help="the Zenoh router's port on 127.0.0.1 (default: 7447; busy: a free one; 0: a free one)")
+    ap.add_argument("--port", type=int, dest="old_port", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--web-port", type=int, default=8080, metavar="PORT",
+                    help="the web page's port (default: %(default)s; busy: the next free one; 0: a free one)")
     ap.add_argument("--summary-json", metavar="FILE", help="also write the summary as JSON")
     ap.add_argument("--record", metavar="FILE", help="record every stream into this MCAP file (teleop record)")
     ap.add_argument("--lockstep", action="store_true",
                     help="run on the lockstep clock: the proxy steps the sites, the run computes what "
-                         "`teleop experiment` computes, at whatever speed the host allows")
-    args = ap.parse_args(argv)
+                         "teleop experiment computes, at whatever speed the host allows")
+    return ap.parse_args(argv)
+
+
+def check_args(args: argparse.Namespace) -> tuple[Scenario, list[str]]:
+    """The scenario and the notes to print, or :class:`ScenarioError`/ValueError naming every
+    flag that is wrong: all of it checked before the demo starts any process."""
+    notes, problems = [], []
+    if args.old_port is not None:
+        if args.router_port is not None:
+            problems.append("--port and --router-port: give only --router-port")
+        else:
+            notes.append("--port is deprecated: it is the router's port, now --router-port "
+                         "(teleop web --port is the page's)")
+            args.router_port = args.old_port
+    if args.router_port is None:
+        args.router_port = 7447
+    if not 0 <= args.router_port <= 65535:
+        problems.append(f"--router-port {args.router_port}: must be a TCP port, 0 to 65535 (0: any free one)")
+    if not 0 <= args.web_port <= 65535:
+        problems.append(f"--web-port {args.web_port}: must be a TCP port, 0 to 65535 (0: any free one)")
+    if args.headless and args.web_port != 8080:
+        notes.append("--web-port is ignored with --headless (no web UI)")
+    for flag, value in (("--record", args.record), ("--summary-json", args.summary_json)):
+        if value is not None and (why := unwritable(Path(value))):
+            problems.append(f"{flag} {value}: {why}")
+    if args.record and args.summary_json and Path(args.record).resolve() == Path(args.summary_json).resolve():
+        problems.append(f"--record and --summary-json are the same file ({args.record})")
     try:
         scenario = load(args.scenario, {k: v for k, v in (("channel.delay", args.delay),
                                                           ("duration", args.duration)) if v is not None})
     except ScenarioError as exc:
+        if not problems:
+            raise
+        problems.append(str(exc))
+    if problems:
+        raise ValueError("; ".join(problems))
+    return scenario, notes
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``teleop demo``: check every flag, start the services, run, stop them all; the exit status."""
+    args = parse_args(argv)
+    try:
+        scenario, notes = check_args(args)
+    except ValueError as exc:  # ScenarioError is one: nothing has started yet
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    for note in notes:
+        say("demo", note)
     delay = scenario.channel.delay
     # Compiled once here, not by the two sites at once (each would compile for minutes on a fresh
     # machine and miss the start-up deadline); they then load the steps from the cache.
     say("demo", "loading the compiled site steps (the first run on a machine compiles them, about 2 min)")
     seconds, compiled = warm_up()
     say("demo", f"site steps {'compiled (cached for the next start)' if compiled else 'loaded'} in {seconds:.1f} s")
-    port = pick_port(args.port)
+    port = pick_port(args.router_port)
     endpoint = f"tcp/127.0.0.1:{port}"
-    busy = f" (port {args.port} is busy)" if args.port and port != args.port else ""
+    busy = f" (port {args.router_port} is busy)" if args.router_port and port != args.router_port else ""
     say("demo", f"router on {endpoint}{busy}")
     web = not args.headless
     stop, reason = threading.Event(), []
@@ -220,8 +281,10 @@ def main(argv: list[str] | None = None) -> int:
         children += [start(n, [*conn, *clock, "--scenario", args.scenario]) for n in ("slave", "master")]
         if args.record:
             # The recorder is one more participant on the bus, the same program a remote host would run.
+            # Started before the sites are up (the lockstep proxy waits for it): it may wait as long as
+            # the demo waits for them (wait_ready, then the first tracking state) before it gives up.
             children.append(start("record", [*conn, "-m", "client", "--out", args.record, "--scenario",
-                                             args.scenario]))
+                                             args.scenario, "--wait", repr(READY_S + 60.0)]))
         if web:
             children.append(start("web", [*conn, "--scenario", args.scenario, "--port", str(args.web_port)],
                                   threading.Event()))

@@ -2,22 +2,45 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
+import os
 import sys
 import threading
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from teleop_lab.shared.scenario_flags import out_dir_problem
+from teleop_lab.shared.scenario_flags import parser as plain_parser
+
 if TYPE_CHECKING:
     from teleop_lab.shared.record.mcap_reader import Record
     from teleop_lab.shared.scenario import Scenario
 
 
+#: ``teleop record --wait``: seconds to reach a router (or peer) and then a control stream.
+WAIT_S = 5.0
+
+
+def unwritable(path: Path) -> str:
+    """Why a file cannot be written at ``path`` ('' if it can), without creating anything."""
+    parent = path.parent if str(path.parent) else Path(".")
+    if path.is_dir():
+        return "is a folder"
+    if not parent.is_dir():
+        return f"no such folder {parent}"
+    if not os.access(parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        return "not writable"
+    return ""
+
+
 def record_main(argv: list[str] | None = None) -> int:
-    """``teleop record --out FILE [--duration S] [zenoh flags]``."""
+    """``teleop record --out FILE [--duration S] [--wait S] [zenoh flags]``: the exit status.
+
+    Exits 1 without keeping a file if no router or peer is reached, or no control stream arrives,
+    within ``--wait`` seconds (2 for a bad flag).
+    """
     import zenoh
 
     from teleop_lab.shared.transport.recorder import LiveRecording
@@ -26,22 +49,37 @@ def record_main(argv: list[str] | None = None) -> int:
         config_from_args,
         install_stop_handlers,
         keys_from_args,
+        zenoh_error_text,
     )
 
-    ap = argparse.ArgumentParser(prog="teleop record", description="Record a distributed run's Zenoh streams "
-                                 "into an MCAP file (stops on Ctrl-C/SIGTERM or after --duration).")
+    ap = plain_parser("teleop record", "Record a distributed run's Zenoh streams into an MCAP file (stops on "
+                      "Ctrl-C/SIGTERM or after --duration; fails if no router or no control stream is reached "
+                      "within --wait).")
     ap.add_argument("--out", required=True, type=Path, help="the .mcap file to write")
     ap.add_argument("--duration", type=float, help="stop after this many seconds")
     ap.add_argument("--scenario", help="scenario the services were started with (stored as metadata only)")
     ap.add_argument("--note", default="", help="free text stored in the record's metadata")
     ap.add_argument("--flush-interval", type=float, default=0.5,
                     help="close the open chunk at least this often, seconds (crash safety; default %(default)s)")
+    ap.add_argument("--wait", type=float, default=WAIT_S, metavar="S",
+                    help="give up (exit 1, no file kept) if no router or peer is reached, or no control stream "
+                         "arrives, within S seconds; raise it to start the recorder before the run "
+                         "(default: %(default)s)")
     add_zenoh_arguments(ap, default_mode="peer")
-    ap.add_argument("--log-level", default="INFO")
+    ap.add_argument("--log-level", default="INFO", help="logging level (default: %(default)s)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="[record] %(levelname)s %(message)s", stream=sys.stderr)
     if not 0 < args.flush_interval <= 1.0:
         print("error: --flush-interval must be in (0, 1] s", file=sys.stderr)
+        return 2
+    if not 0 < args.wait < float("inf"):
+        print(f"error: --wait {args.wait}: must be a positive number of seconds", file=sys.stderr)
+        return 2
+    if args.duration is not None and not 0 < args.duration < float("inf"):
+        print(f"error: --duration {args.duration}: must be a positive number of seconds", file=sys.stderr)
+        return 2
+    if why := unwritable(args.out):
+        print(f"error: --out {args.out}: {why}", file=sys.stderr)
         return 2
     try:
         conf = config_from_args(args)
@@ -58,7 +96,25 @@ def record_main(argv: list[str] | None = None) -> int:
     # The receiver thread stamps receive times as soon as it holds the GIL: hand it over more often
     # than the default 5 ms while the writer thread converts and compresses.
     sys.setswitchinterval(0.0005)
-    with zenoh.open(conf) as session:
+    where = " ".join(args.connect) if args.connect else "no -e/--connect given, multicast scouting " + (
+        "on" if args.multicast_scouting else "off")
+    try:
+        session = zenoh.open(conf)
+    except zenoh.ZError as exc:  # a client that reaches no router fails here
+        print(f"error: teleop record: cannot open a Zenoh session ({where}): {zenoh_error_text(exc)}",
+              file=sys.stderr)
+        return 1
+    with session:
+        # Nobody to record from: say so before any file exists.
+        t_wait = time.monotonic() + args.wait
+        while not (session.info.routers_zid() or session.info.peers_zid()):
+            if stop.wait(0.1):
+                print("stopped before reaching a Zenoh router or peer: no file written", file=sys.stderr)
+                return 0
+            if time.monotonic() >= t_wait:
+                print(f"error: teleop record: reached no Zenoh router or peer within {args.wait:g} s ({where}); "
+                      f"nothing recorded, no file written", file=sys.stderr)
+                return 1
         recording = LiveRecording(session, keys, args.out, source="teleop record", scenario=scenario,
                                   note=args.note, connect=args.connect or [], flush_interval=args.flush_interval)
         recording.start()
@@ -67,13 +123,29 @@ def record_main(argv: list[str] | None = None) -> int:
         token = session.liveliness().declare_token(keys.alive("record"))
         logging.getLogger("teleop.record").info("recording %s/** into %s", keys.prefix, args.out)
         t_end = time.monotonic() + args.duration if args.duration else None
+        t_first = time.monotonic() + args.wait
+        silent = False
         while not stop.is_set():
-            left = None if t_end is None else t_end - time.monotonic()
+            now = time.monotonic()
+            if now >= t_first and not recording.control_messages():
+                silent = True  # a router, but no run behind it (or under another --prefix)
+                break
+            left = None if t_end is None else t_end - now
             if left is not None and left <= 0:
                 break
             stop.wait(0.2 if left is None else min(0.2, left))
         token.undeclare()
         recording.stop()
+        if not recording.control_messages():
+            # Only metadata and the recorder's own stats: not a record of any run; keep nothing.
+            args.out.unlink(missing_ok=True)
+            if silent or not stop.is_set():
+                print(f"error: teleop record: no control stream under {keys.prefix}/ (master/state, slave/state) "
+                      f"within {args.wait:g} s ({where}); is the run up, with this --prefix? no file written",
+                      file=sys.stderr)
+                return 1
+            print(f"stopped before any control stream arrived: no file written ({args.out})", file=sys.stderr)
+            return 0
     print(f"wrote {args.out}: {recording.summary()}")
     return 0
 
@@ -97,9 +169,9 @@ def replay_main(argv: list[str] | None = None) -> int:
     )
     from teleop_lab.web.app import Page, add_page_arguments, page_argument_error
 
-    ap = argparse.ArgumentParser(prog="teleop replay", description="Play a record onto Zenoh and show it in "
-                                 "the web UI (time slider, play/pause, speed).")
-    ap.add_argument("file", type=Path)
+    ap = plain_parser("teleop replay", "Play a record onto Zenoh and show it in the web UI (time slider, "
+                      "play/pause, speed).")
+    ap.add_argument("file", type=Path, help="the MCAP record to play")
     ap.add_argument("--speed", type=float, default=1.0, help="playback speed (default %(default)s)")
     ap.add_argument("--start", type=float, default=0.0, help="start at this record time, seconds")
     ap.add_argument("--paused", action="store_true", help="start paused (use the slider or replay/control)")
@@ -126,13 +198,14 @@ def replay_main(argv: list[str] | None = None) -> int:
     except (OSError, ValueError) as exc:  # ScenarioError is a ValueError
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    if rec.error:
-        print(f"note: {args.file} ends early ({rec.error}); playing what it holds", file=sys.stderr)
     topics = args.topics or default_topics(rec)
     events = events_of(rec, topics)
     if not events:
-        print(f"error: nothing to play in {args.file} (topics {', '.join(topics) or 'none'})", file=sys.stderr)
-        return 1
+        cut = f"; it is truncated ({rec.error})" if rec.error else ""
+        print(f"error: {args.file}: nothing to play (topics {', '.join(topics) or 'none'}){cut}", file=sys.stderr)
+        return 2
+    if rec.error:
+        print(f"note: {args.file} ends early ({rec.error}); playing what it holds", file=sys.stderr)
     stop = threading.Event()
     install_stop_handlers(stop)
     with zenoh.open(conf) as session:
@@ -187,21 +260,45 @@ def _replay_scenario(rec: Record, name: str | None) -> Scenario:
     return load(fallback)
 
 
+def _truncation(path: Path) -> str:
+    """Why reading ``path`` stopped early ('' if it read to its end or cannot be read at all)."""
+    from teleop_lab.shared.record.mcap_reader import read_record
+
+    try:
+        return read_record(path).error
+    except ValueError:
+        return ""
+
+
 def report_main(argv: list[str] | None = None) -> int:
     """``teleop report FILE --out DIR``."""
     from teleop_lab.shared.record.report import ReportError, write_report
 
-    ap = argparse.ArgumentParser(prog="teleop report", description="metrics.json and figures from a record, "
-                                 "by the same code as teleop experiment.")
-    ap.add_argument("file", type=Path)
+    ap = plain_parser("teleop report", "metrics.json and figures from a record, by the same code as "
+                      "teleop experiment.")
+    ap.add_argument("file", type=Path, help="the MCAP record to judge")
     ap.add_argument("--out", required=True, type=Path, help="folder for metrics.json, timeseries.npz, figures")
     args = ap.parse_args(argv)
+    if problem := out_dir_problem(args.out):
+        print(f"error: --out {args.out}: {problem}", file=sys.stderr)
+        return 2
     try:
         written = write_report(args.file, args.out)
-    except (OSError, ValueError, KeyError) as exc:  # ReportError is a ValueError
-        kind = "error" if not isinstance(exc, ReportError) else "cannot judge"
-        print(f"{kind}: {exc}", file=sys.stderr)
-        return 1
+    except (OSError, ValueError, KeyError) as exc:  # RecordError and ReportError are ValueErrors
+        # A bad file or folder is an input error (2), like every other command's; nothing was written
+        # (write_report moves its files in only once all are complete).
+        kind = "cannot judge" if isinstance(exc, ReportError) else "error"
+        if isinstance(exc, OSError):
+            where = args.file if exc.filename and Path(exc.filename) == args.file else f"--out {args.out}"
+            text = f"{where}: {exc.strerror or exc}; nothing written"
+        elif isinstance(exc, KeyError):
+            text = f"{args.file}: a record without {exc}"
+        else:
+            text = str(exc)
+        if isinstance(exc, ReportError | KeyError) and (cut := _truncation(args.file)):
+            text += f"; it is truncated ({cut})"
+        print(f"{kind}: {text}", file=sys.stderr)
+        return 2
     m = json.loads((args.out / "metrics.json").read_text())
     print(f"{args.file.name}: tracking_nrmse {m.get('tracking_nrmse')}, manifold_rms {m.get('manifold_rms')}, "
           f"steps {m.get('steps')}")

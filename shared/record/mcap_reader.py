@@ -8,6 +8,8 @@ tail: a recorder killed with SIGKILL leaves a file that reads up to its last flu
 from __future__ import annotations
 
 import json
+import os
+import struct
 from collections import defaultdict
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -15,10 +17,21 @@ from pathlib import Path
 from typing import Any
 
 import msgspec
+from mcap.exceptions import McapError
 from mcap.records import Channel, DataEnd, Footer, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
 from teleop_lab.shared.record.schema import codec_for, key_suffix
+
+#: The first bytes of every MCAP file (the specification's magic: 0x89 "MCAP" "0" CR LF).
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+class RecordError(ValueError):
+    """A file that is no record at all: missing, a folder, empty, not MCAP, cut inside its header.
+
+    The message names the file and what is wrong, in one line.
+    """
 
 
 @dataclass
@@ -115,17 +128,39 @@ class Record:
 def read_record(path: str | Path, topics: Iterable[str] | None = None) -> Record:
     """Read a record (all topics, or only ``topics``), tolerating a truncated tail.
 
+    A file cut after its header reads up to its last whole record (``error`` says why it stopped);
+    one that holds no record at all is refused.
+
     Raises:
-        mcap.exceptions.McapError: the file is not MCAP at all (bad magic or header).
+        RecordError: the file is missing, unreadable, a folder, empty, not MCAP, or cut before its
+            first record ends.
     """
     path = Path(path)
     want = set(topics) if topics is not None else None
     rec = Record(path)
     channels: dict[int, str] = {}
     schema_names: dict[int, str] = {}
-    with path.open("rb") as f:
+    try:
+        f = path.open("rb")
+    except FileNotFoundError:
+        raise RecordError(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise RecordError(f"{path}: is a folder, not an MCAP record") from None
+    except OSError as exc:
+        raise RecordError(f"{path}: cannot read ({exc.strerror})") from None
+    with f:
+        size = os.fstat(f.fileno()).st_size
+        if size == 0:
+            raise RecordError(f"{path}: empty file (0 bytes), not an MCAP record")
+        if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC[:size]:
+            raise RecordError(f"{path}: not an MCAP record (it does not start with MCAP's magic bytes)")
+        f.seek(0)
         records = StreamReader(f).records
-        first = next(records)  # raises for a file that is not MCAP
+        try:
+            first = next(records)
+        except (McapError, StopIteration, ValueError, struct.error):
+            # The magic is there but not one whole record follows: a file cut at its very start.
+            raise RecordError(f"{path}: truncated MCAP record ({size} bytes: it ends inside its header)") from None
         if isinstance(first, Header):
             rec.library = first.library
         in_summary = False
@@ -148,6 +183,6 @@ def read_record(path: str | Path, topics: Iterable[str] | None = None) -> Record
                 elif isinstance(r, Footer):
                     rec.finalized = True
         except Exception as exc:  # noqa: BLE001 - a crashed writer's tail can fail in many ways
-            rec.error = f"{type(exc).__name__}: {exc}" or type(exc).__name__
+            rec.error = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
     rec.messages = dict(rec.messages)
     return rec

@@ -329,6 +329,12 @@ class LiveRecording:
             writer.close()
         return self.stats
 
+    def control_messages(self) -> int:
+        """Messages of the control streams (the sites' and the link's states) received so far."""
+        rec = self.recorder
+        # The writer thread adds streams while this reads: copy the values, never iterate the dict.
+        return 0 if rec is None else sum(c.received for c in list(rec.stats.streams.values()))
+
     def summary(self) -> str:
         """One line: messages written, per stream received and gaps, overflow (after :meth:`stop`)."""
         s = self.stats

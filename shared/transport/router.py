@@ -6,7 +6,6 @@ know the others' addresses. Runs until SIGINT or SIGTERM, then closes its sessio
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import sys
@@ -14,9 +13,11 @@ import threading
 
 import zenoh
 
+from teleop_lab.shared.scenario_flags import parser as plain_parser
 from teleop_lab.shared.transport.zenoh_cli import (
     add_zenoh_arguments,
     config_from_args,
+    init_zenoh_log,
     install_stop_handlers,
     keys_from_args,
 )
@@ -26,8 +27,8 @@ log = logging.getLogger("teleop.router")
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="teleop router", description=__doc__.splitlines()[0])
-    add_zenoh_arguments(parser, default_listen=[DEFAULT_LISTEN])
+    parser = plain_parser("teleop router", __doc__.splitlines()[0])
+    add_zenoh_arguments(parser, default_listen=[DEFAULT_LISTEN], forced_mode="router")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s router %(levelname)s %(message)s")
     args.mode = "router"  # whatever the file says: this program is the router
@@ -39,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     stop = threading.Event()
     install_stop_handlers(stop)
-    zenoh.init_log_from_env_or("error")
+    init_zenoh_log("error")
     try:
         session = zenoh.open(conf)
     except zenoh.ZError as e:

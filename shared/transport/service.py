@@ -21,7 +21,7 @@ import zenoh
 from teleop_lab.shared.codec import DecodeError, DropCounter, encode
 from teleop_lab.shared.loop import warm_up
 from teleop_lab.shared.scenario import Scenario, ScenarioError, load
-from teleop_lab.shared.scenario_flags import add_override_flags, overrides_from
+from teleop_lab.shared.scenario_flags import PlainHelpFormatter, add_override_flags, overrides_from
 from teleop_lab.shared.transport.keys import Keys
 from teleop_lab.shared.transport.lockstep import SiteClock, add_clock_argument, clock_from
 from teleop_lab.shared.transport.publish import PayloadQueue, TickQueue, declare_control_publisher
@@ -50,6 +50,8 @@ class ServiceContext:
     counters: dict[str, int] = field(default_factory=dict)
     #: What the service runs (e.g. ``controller``), published with its stats as ``info``.
     info: dict[str, Any] = field(default_factory=dict)
+    #: The log of the run-time settings the site applied.
+    applied: AppliedLog = field(default_factory=lambda: AppliedLog(log))
 
     def local_time(self, monotonic: float) -> float:
         """Seconds since the service started: the site's clock (never compared across hosts)."""
@@ -129,12 +131,52 @@ def feed(ctx: ServiceContext, inputs: list[tuple[float, bytes]], decode: Callabl
 S = TypeVar("S")
 
 
+class AppliedLog:
+    """One INFO line per run-time setting a site applied, at most ``burst`` a second.
+
+    A person changes settings a few times a minute, and each deserves its line; a script that
+    floods valid settings must not flood the log: past ``burst`` in one second the rest are
+    counted and said in one line once the second is over (or at :meth:`flush`).
+
+    Args:
+        logger: Where to log.
+        burst: Lines per second before counting instead.
+        clock: Monotonic clock.
+    """
+
+    def __init__(self, logger: logging.Logger, burst: int = 5, clock: Callable[[], float] = time.monotonic) -> None:
+        self._log, self.burst, self._clock = logger, burst, clock
+        self._second, self._lines, self._unlogged, self._what = -1.0, 0, 0, ""
+
+    def applied(self, what: str, payload: bytes, replaced: bool) -> None:
+        """Log that ``what`` applied ``payload``; ``replaced``: the site was rebuilt (a reset, a new law)."""
+        now = self._clock()
+        if now - self._second >= 1.0:
+            self.flush()
+            self._second, self._lines = now, 0
+        if self._lines >= self.burst:
+            self._unlogged, self._what = self._unlogged + 1, what
+            return
+        self._lines += 1
+        text = payload.decode("utf-8", errors="replace")
+        text = text if len(text) <= 200 else text[:200] + "..."
+        self._log.info("%s applied: %s%s", what, text,
+                       " (the site restarted from rest)" if replaced else "")
+
+    def flush(self) -> None:
+        """Say how many settings were applied without a line of their own, if any."""
+        if self._unlogged:
+            self._log.info("%s applied %d more settings (beyond %d lines a second; their count is in the "
+                           "stats' counters.configs)", self._what, self._unlogged, self.burst)
+            self._unlogged = 0
+
+
 def configure(ctx: ServiceContext, queue: PayloadQueue, site: S, t: float, what: str) -> S:
     """Apply every queued run-time setting to ``site`` (its ``configure``); returns the site to use.
 
-    A setting the site refuses (``ValueError``) is dropped and counted as ``config`` with its reason;
-    each applied one counts as ``configs``, and each that replaced the site (a reset, a new law) as
-    ``resets``.
+    A setting the site refuses (``ValueError``) is dropped and counted as ``config`` with its reason
+    (logged at most once a second); each applied one counts as ``configs`` and is logged as applied
+    (:class:`AppliedLog`), and each that replaced the site (a reset, a new law) counts as ``resets``.
     """
     for _, payload in drain(ctx, queue, what):
         try:
@@ -145,6 +187,7 @@ def configure(ctx: ServiceContext, queue: PayloadQueue, site: S, t: float, what:
         ctx.counters["configs"] += 1
         if new is not site:
             ctx.counters["resets"] += 1
+        ctx.applied.applied(what, payload, new is not site)
         site = new
     return site
 
@@ -172,7 +215,7 @@ class SiteAdapter(Protocol):
 
 
 def service_parser(name: str, description: str) -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog=f"teleop {name}", description=description)
+    ap = argparse.ArgumentParser(prog=f"teleop {name}", description=description, formatter_class=PlainHelpFormatter)
     add_override_flags(ap, scenario_required=False)
     add_clock_argument(ap)
     add_zenoh_arguments(ap, default_mode="peer")
@@ -220,6 +263,7 @@ def run_service(name: str, args: argparse.Namespace, setup: Callable[[ServiceCon
 
         def publish_stats(stats: LoopStats) -> None:
             ctx.drops.flush()
+            ctx.applied.flush()
             stats_pub.put(encode_json({"loop": stats, "drops": ctx.drops.totals, "counters": ctx.counters,
                                        "info": ctx.info}))
 
@@ -236,6 +280,7 @@ def run_service(name: str, args: argparse.Namespace, setup: Callable[[ServiceCon
                 rc = _run_realtime(ctx, adapter, pub, eval_pub, window, publish_stats, stop)
         finally:
             ctx.drops.flush(force=True)
+            ctx.applied.flush()
         last = window.history[-1] if window.history else None
         if last is not None:
             log.info("%s stopped after %d ticks, %d overruns; last window p50 %.3f ms p99 %.3f ms", name,

@@ -14,7 +14,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import signal
+import sys
 import threading
 
 import zenoh
@@ -27,6 +29,7 @@ def add_zenoh_arguments(
     *,
     default_mode: str | None = None,
     default_listen: list[str] | None = None,
+    forced_mode: str | None = None,
 ) -> argparse.ArgumentParser:
     """Add the Zenoh and key-prefix flags to ``parser`` (returned for chaining).
 
@@ -34,10 +37,13 @@ def add_zenoh_arguments(
         parser: The service's parser.
         default_mode: Mode used when neither ``--mode`` nor the configuration sets one.
         default_listen: Listen endpoints used when ``--listen`` is not given.
+        forced_mode: The mode the program always runs in, whatever ``--mode`` or the file says
+            (the router); its help says so.
     """
     g = parser.add_argument_group("zenoh")
-    g.add_argument("-m", "--mode", choices=["peer", "client", "router"], default=None,
-                   help=f"session mode (default: {default_mode or 'from the configuration, else peer'})")
+    mode_help = (f"session mode: always {forced_mode} for this program, whatever this flag or the configuration says"
+                 if forced_mode else f"session mode (default: {default_mode or 'from the configuration, else peer'})")
+    g.add_argument("-m", "--mode", choices=["peer", "client", "router"], default=None, help=mode_help)
     g.add_argument("-e", "--connect", metavar="ENDPOINT", action="append",
                    help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
     g.add_argument("-l", "--listen", metavar="ENDPOINT", action="append", default=None,
@@ -55,13 +61,40 @@ def add_zenoh_arguments(
     return parser
 
 
+def zenoh_error_text(exc: BaseException) -> str:
+    """What a Zenoh error says, in one line without the Rust source locations it appends.
+
+    ``Json5Err(Message { msg: "...", ... }) at /root/.cargo/.../config.rs:86.`` becomes the message.
+    """
+    text = str(exc)
+    if m := re.search(r'msg: "((?:[^"\\]|\\.)*)"', text):
+        text = m.group(1)
+    text = re.sub(r"\s+at /\S+\.rs:\d+\.?", "", text).replace("\\n", " ")
+    return re.sub(r"\s+", " ", text).strip()
+
+
 def config_from_args(args: argparse.Namespace) -> zenoh.Config:
     """Build the session configuration from the parsed flags.
 
     Raises:
-        ValueError: for a malformed ``--cfg`` item.
-        zenoh.ZError: for a bad file, ``ZENOH_CONFIG`` or value.
+        ValueError: naming the flag (or ``ZENOH_CONFIG``) for a bad file, endpoint or value, in one line.
     """
+    try:
+        return _config_from_args(args)
+    except zenoh.ZError as exc:
+        raise ValueError(f"Zenoh configuration ({_config_source(args)}): {zenoh_error_text(exc)}") from None
+
+
+def _config_source(args: argparse.Namespace) -> str:
+    """Which flags and file made the configuration, for an error message."""
+    parts = [f"--config {args.config}" if args.config else
+             f"ZENOH_CONFIG={os.environ['ZENOH_CONFIG']}" if os.environ.get("ZENOH_CONFIG") else ""]
+    parts += [f"-e {e}" for e in args.connect or []] + [f"-l {e}" for e in args.listen or []]
+    parts += [f"--cfg {c}" for c in args.cfg]
+    return " ".join(p for p in parts if p) or "defaults"
+
+
+def _config_from_args(args: argparse.Namespace) -> zenoh.Config:
     if args.config:
         conf = zenoh.Config.from_file(args.config)
     elif os.environ.get("ZENOH_CONFIG"):
@@ -86,6 +119,19 @@ def config_from_args(args: argparse.Namespace) -> zenoh.Config:
             raise ValueError(f"--cfg {item!r}: expected KEY:VALUE")
         conf.insert_json5(key, value)
     return conf
+
+
+def init_zenoh_log(level: str = "error") -> None:
+    """Start Zenoh's own (Rust) logger at ``level`` unless ``RUST_LOG`` says otherwise.
+
+    Its lines are coloured with ANSI codes by default, which a log file or a launcher's pipe
+    (``teleop demo``) keeps as escape sequences: colour only when stderr is a terminal.
+    ``NO_COLOR`` (https://no-color.org), which that logger honours, is set for it otherwise; a value
+    the user set is left alone.
+    """
+    if not sys.stderr.isatty():
+        os.environ.setdefault("NO_COLOR", "1")
+    zenoh.init_log_from_env_or(level)
 
 
 def keys_from_args(args: argparse.Namespace) -> Keys:
