@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -31,6 +31,9 @@ from teleop_lab.shared.analysis.summary import run_metrics
 from teleop_lab.shared.messages import MasterState, SlaveState
 from teleop_lab.shared.record.mcap_reader import Record, read_record
 from teleop_lab.shared.results import jsonable  # the experiment's own rounding, so files compare equal
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 
 class ReportError(ValueError):
@@ -110,7 +113,9 @@ def _experiment_report(rec: Record) -> tuple[dict[str, Any], dict[str, np.ndarra
     series = experiment_series(rec)
     # The experiment's own function: the same keys, in the same order, as its metrics.json.
     m = run_metrics(scenario, series, rec.meta("experiment", "realtime_factor"))
-    fig = {"title": scenario.name, "delay_s": scenario.channel.delay, "dt": scenario.dt}
+    # The wall setting tells the figures whether a flat contact force means "no wall" (sensor noise only).
+    fig = {"title": scenario.name, "delay_s": scenario.channel.delay, "dt": scenario.dt,
+           "wall": bool(scenario.wall.enabled)}
     return m, series, fig
 
 
@@ -130,19 +135,22 @@ def _live_report(rec: Record) -> tuple[dict[str, Any], dict[str, np.ndarray], di
     m["source"] = {"kind": "live", "reference": "slave q_ref (K_p q_m^d), delay 0",
                    "delay_source": channel.get("source", "unknown"), **notes}
     title = rec.meta("scenario", "name") or Path(rec.path).stem
-    fig = {"title": str(title), "delay_s": float(delay or 0.0), "dt": dt}
+    # No wall setting: the page can move or remove the wall during a live run; the truth decides.
+    fig = {"title": str(title), "delay_s": float(delay or 0.0), "dt": dt, "wall": None}
     return m, series, fig
 
 
-def write_report(path: str | Path, out: str | Path) -> list[Path]:
+def write_report(path: str | Path, out: str | Path, keep: dict[str, Figure] | None = None) -> list[Path]:
     """Write ``metrics.json``, ``timeseries.npz``, the figures and ``figures.json`` into ``out``.
 
-    Each file is complete or absent: written into a temporary folder, then moved.
+    Each file is complete or absent: written into a temporary folder, then moved. ``keep``: the
+    figures' matplotlib Figures, left open, by file name (for tests).
     """
     m, series, fig = report(path)
     with atomic_files(out) as (tmp, written):
         (tmp / "metrics.json").write_text(json.dumps(jsonable(m), indent=2) + "\n")
         np.savez_compressed(tmp / "timeseries.npz", **series)
-        drawn = figures.paper_figures(series, title=fig["title"], delay_s=fig["delay_s"], dt=fig["dt"], out=tmp)
+        drawn = figures.paper_figures(series, title=fig["title"], delay_s=fig["delay_s"], dt=fig["dt"], out=tmp,
+                                      wall=fig["wall"], keep=keep)
         (tmp / "figures.json").write_text(json.dumps(drawn, indent=2) + "\n")
     return written
