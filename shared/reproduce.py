@@ -17,7 +17,6 @@ check the data behind a figure rather than its pixels.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import subprocess
@@ -30,8 +29,17 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
 
 from teleop_lab.shared.analysis import stability  # noqa: E402
+from teleop_lab.shared.analysis.figures import (  # noqa: E402
+    dash,
+    force_unit,
+    legend_outside,
+    no_contact_reason,
+    save,
+    shade,
+)
 from teleop_lab.shared.analysis.metrics import channel_energy, delayed  # noqa: E402
 from teleop_lab.shared.results import Result  # noqa: E402
 from teleop_lab.shared.scenario import Scenario, load  # noqa: E402
@@ -119,20 +127,34 @@ def run_all(quick: bool, log: bool = True) -> dict[tuple[str, str], Result]:
 class FigureLog:
     """Draws panels and records what was drawn (series, length, range) for ``figures.json``."""
 
-    def __init__(self, out: Path) -> None:
+    def __init__(self, out: Path, keep: dict[str, Figure] | None = None) -> None:
         self.out = out
+        self.keep = keep
         self.entries: dict[str, dict[str, object]] = {}
 
     def draw(self, name: str, fig_no: int, s: dict[str, np.ndarray], title: str,
              panels: list[tuple[str, list[tuple[str, np.ndarray, str, str, str]]]],
-             xlim: tuple[float, float] | None = None) -> Path:
-        """``panels``: ``(ylabel, [(series name, values (T,), label, color, style), ...])``."""
+             xlim: tuple[float, float] | None = None, notes: dict[int, str] | None = None) -> Path:
+        """Draw one figure and log what it drew.
+
+        Args:
+            name: The PNG's file name.
+            fig_no: The paper's figure number.
+            s: The run's series (``t`` is the time axis).
+            title: The figure's title, after "Fig. N (simulated): ".
+            panels: ``(ylabel with its unit, [(series name, values (T,), label, color, style), ...])``
+                per panel, top to bottom.
+            xlim: A time window (a zoom); the panels then do not share the time axis.
+            notes: Panel index -> a title over that panel (e.g. that it shows sensor noise only).
+        """
         t = s["t"]
-        fig, axes = plt.subplots(len(panels), 1, figsize=(9, 2.2 * len(panels) + 0.7), sharex=xlim is None,
+        fig, axes = plt.subplots(len(panels), 1, figsize=(10.5, 2.2 * len(panels) + 0.7), sharex=xlim is None,
                                  squeeze=False)
         drawn: dict[str, dict[str, float]] = {}
         step = max(1, len(t) // MAX_POINTS)
-        for ax, (ylabel, lines) in zip(axes[:, 0], panels, strict=True):
+        for i, (ax, (ylabel, lines)) in enumerate(zip(axes[:, 0], panels, strict=True)):
+            if notes and i in notes:
+                ax.set_title(notes[i], fontsize=8, loc="left")
             for series, y, label, color, style in lines:
                 tt, yy = t, y
                 if xlim is not None:
@@ -147,13 +169,12 @@ class FigureLog:
                     stats["max"] = max(stats["max"], float(np.max(yy)))
             ax.set_ylabel(ylabel, fontsize=8)
             ax.grid(alpha=0.3)
-            ax.legend(loc="upper right", fontsize=7, ncol=min(4, len(lines)))
+            legend_outside(ax)
+            if xlim is not None:  # not shared: every panel shows its own time axis
+                ax.set_xlabel("time (s)")
         axes[-1, 0].set_xlabel("time (s)")
         fig.suptitle(f"Fig. {fig_no} (simulated): {title}", fontsize=9)
-        fig.tight_layout()
-        path = self.out / name
-        fig.savefig(path, dpi=100)
-        plt.close(fig)
+        path = save(fig, self.out / name, dpi=100, keep=self.keep)
         self.entries[name] = {"figure": fig_no, "caption": CAPTIONS[fig_no][1], "case": CAPTIONS[fig_no][0],
                               "series": drawn}
         return path
@@ -163,12 +184,14 @@ def _j(a: np.ndarray, j: int) -> np.ndarray:
     return a[:, j]
 
 
-def draw_paper_figures(runs: dict[tuple[str, str], Result], out: Path) -> dict[str, dict[str, object]]:
-    """Figs. 3–6 and 8–14 from the ``exact`` runs."""
-    log = FigureLog(out)
+def draw_paper_figures(runs: dict[tuple[str, str], Result], out: Path,
+                       keep: dict[str, Figure] | None = None) -> dict[str, dict[str, object]]:
+    """Figs. 3–6 and 8–14 from the ``exact`` runs (``keep``: the Figures, left open, by file name)."""
+    log = FigureLog(out, keep)
     for fig_no, case_key in ((3, "1dof-T0"), (4, "1dof-T2")):
         s = runs[(case_key, "exact")].series
         T = "T = 0" if fig_no == 3 else "T = 2 s"
+        reason = no_contact_reason(s, runs[(case_key, "exact")].scenario.wall.enabled)
         log.draw(f"fig{fig_no:02d}.png", fig_no, s, f"case 1, master, slave and estimates, {T}", [
             ("position (rad)", [("q_m", _j(s["q_m"], 0), "master $q_m$", MASTER, "-"),
                                 ("q_s", _j(s["q_s"], 0), "slave $q_s$", SLAVE, "-")]),
@@ -178,9 +201,10 @@ def draw_paper_figures(runs: dict[tuple[str, str], Result], out: Path) -> dict[s
             ("acceleration (rad/s²)", [("ddq_m", _j(s["ddq_m"], 0), "master", MASTER, "-"),
                                        ("ddq_s", _j(s["ddq_s"], 0), "slave (sensor)", SLAVE, "-"),
                                        ("ddq_hat", _j(s["ddq_hat"], 0), "observer", EST1, "--")]),
-            ("force (N m)", [("f_e_true", _j(s["f_e_true"], 0), "contact $f_e$", SLAVE, "-"),
-                             ("f_h", _j(s["f_h"], 0), "operator $f_h$", MASTER, "-")]),
-        ])
+            (f"force ({force_unit(s['f_e'].shape[1])})", [
+                ("f_e_true", _j(s["f_e_true"], 0), "contact $f_e$", SLAVE, "-"),
+                ("f_h", _j(s["f_h"], 0), "operator $f_h$", MASTER, "-")]),
+        ], notes=None if reason is None else {3: f"{reason}: the contact force $f_e$ is 0"})
     s = runs[("1dof-T2", "exact")].series
     log.draw("fig05.png", 5, s, "case 1, control signals, T = 2 s", [
         ("master $u_m$ (N m)", [("u_m", _j(s["u_m"], 0), "$u_m$", MASTER, "-")]),
@@ -195,47 +219,50 @@ def draw_paper_figures(runs: dict[tuple[str, str], Result], out: Path) -> dict[s
     s = runs[("2dof-T2", "exact")].series
     n = s["q_m"].shape[1]
     T2 = "T = 2 s"
+    reason = no_contact_reason(s, runs[("2dof-T2", "exact")].scenario.wall.enabled)
     log.draw("fig08.png", 8, s, f"case 2, positions and contact force, {T2}", [
-        *[(f"joint {j + 1} (rad)", [("q_m", _j(s["q_m"], j), "master", MASTER, "-"),
+        *[(f"joint {j + 1} position (rad)", [("q_m", _j(s["q_m"], j), "master", MASTER, "-"),
                                     ("q_s", _j(s["q_s"], j), "slave", SLAVE, "-"),
                                     ("q_s_meas", _j(s["q_s_meas"], j), "encoder", EST2, ":")]) for j in range(n)],
-        ("contact force (N)", [("f_e_true", _j(s["f_e_true"], 0), "$f_e$ x", SLAVE, "-"),
-                               ("f_e_echo", _j(s["f_e_echo"], 0), "$f_e^d$ at master", MASTER, "--")]),
-    ])
+        (f"contact force, x ({force_unit(s['f_e'].shape[1])})", [
+            ("f_e_true", _j(s["f_e_true"], 0), "$f_e$ x", SLAVE, "-"),
+            ("f_e_echo", _j(s["f_e_echo"], 0), "$f_e^d$ at master", MASTER, "--")]),
+    ], notes=None if reason is None else {n: f"{reason}: $f_e^d$ is the force sensor's noise only"})
     log.draw("fig09.png", 9, s, f"case 2, velocities, {T2}", [
-        (f"joint {j + 1} (rad/s)", [("dq_m", _j(s["dq_m"], j), "master", MASTER, "-"),
+        (f"joint {j + 1} velocity (rad/s)", [("dq_m", _j(s["dq_m"], j), "master", MASTER, "-"),
                                     ("dq_s", _j(s["dq_s"], j), "slave (sensor)", SLAVE, "-"),
                                     ("dq_hat", _j(s["dq_hat"], j), "observer", EST2, "--")]) for j in range(n)])
     t_zoom = _zoom_window(s)
     log.draw("fig10.png", 10, s, f"case 2, accelerations, {T2}", [
-        *[(f"joint {j + 1} (rad/s²)", [("ddq_m", _j(s["ddq_m"], j), "master", MASTER, "-"),
+        *[(f"joint {j + 1} acceleration (rad/s²)", [("ddq_m", _j(s["ddq_m"], j), "master", MASTER, "-"),
                                        ("ddq_s", _j(s["ddq_s"], j), "slave (sensor)", SLAVE, "-"),
                                        ("ddq_hat", _j(s["ddq_hat"], j), "observer", EST2, "--")]) for j in range(n)],
     ])
     _zoom_inset(log, s, t_zoom)
     log.draw("fig11.png", 11, s, f"case 2, control signals, {T2}", [
-        ("master $u_m$ (N m)", [("u_m", _j(s["u_m"], j), f"$u_m$[{j + 1}]", MASTER, "-" if j == 0 else "--")
+        ("master $u_m$ (N m)", [("u_m", _j(s["u_m"], j), f"$u_m$[{j + 1}]", shade(MASTER, j), dash(j))
                                 for j in range(n)]),
-        ("slave $u_s$ (N m)", [("u_s", _j(s["u_s"], j), f"$u_s$[{j + 1}]", SLAVE, "-" if j == 0 else "--")
+        ("slave $u_s$ (N m)", [("u_s", _j(s["u_s"], j), f"$u_s$[{j + 1}]", shade(SLAVE, j), dash(j))
                                for j in range(n)]),
     ])
     log.draw("fig12.png", 12, s, f"case 2, slave velocity and its estimation error, {T2}", [
-        *[(f"joint {j + 1} (rad/s)", [("dq_s", _j(s["dq_s"], j), "slave", SLAVE, "-"),
+        *[(f"joint {j + 1} velocity (rad/s)", [("dq_s", _j(s["dq_s"], j), "slave", SLAVE, "-"),
                                       ("dq_hat", _j(s["dq_hat"], j), "observer", EST2, "--")]) for j in range(n)],
-        ("velocity error (rad/s)", [("dq_hat-dq_s", _j(s["dq_hat"] - s["dq_s"], j), f"joint {j + 1}", EST2,
-                                     "-" if j == 0 else ":") for j in range(n)]),
+        ("velocity error (rad/s)", [("dq_hat-dq_s", _j(s["dq_hat"] - s["dq_s"], j), f"joint {j + 1}",
+                                     shade(EST2, j), dash(j)) for j in range(n)]),
     ])
     for fig_no, key, T in ((13, "2dof-sine", "T = 250 ms"), (14, "2dof-random", "T = 500 ms")):
         s = runs[(key, "exact")].series
         kind = "sinusoidal" if fig_no == 13 else "random"
         log.draw(f"fig{fig_no}.png", fig_no, s, f"case 2, {kind} $f_h$, {T}", [
-            *[(f"joint {j + 1} (rad)", [("q_m", _j(s["q_m"], j), "master", MASTER, "-"),
+            *[(f"joint {j + 1} position (rad)", [("q_m", _j(s["q_m"], j), "master", MASTER, "-"),
                                         ("q_s", _j(s["q_s"], j), "slave", SLAVE, "-")]) for j in range(n)],
-            ("velocity (rad/s)", [("dq_s", _j(s["dq_s"], j), f"slave [{j + 1}]", SLAVE, "-" if j == 0 else "--")
+            ("velocity (rad/s)", [("dq_s", _j(s["dq_s"], j), f"slave [{j + 1}]", shade(SLAVE, j), dash(j))
                                   for j in range(n)]
-             + [("dq_hat", _j(s["dq_hat"], j), f"observer [{j + 1}]", EST2, ":") for j in range(n)]),
-            ("velocity est. error (rad/s)", [("dq_hat-dq_s", _j(s["dq_hat"] - s["dq_s"], j), f"joint {j + 1}", EST2,
-                                              "-" if j == 0 else ":") for j in range(n)]),
+             + [("dq_hat", _j(s["dq_hat"], j), f"observer [{j + 1}]", shade(EST2, j), dash(j + 2))
+                for j in range(n)]),
+            ("velocity est. error (rad/s)", [("dq_hat-dq_s", _j(s["dq_hat"] - s["dq_s"], j), f"joint {j + 1}",
+                                              shade(EST2, j), dash(j)) for j in range(n)]),
         ])
     return log.entries
 
@@ -252,17 +279,19 @@ def _zoom_inset(log: FigureLog, s: dict[str, np.ndarray], window: tuple[float, f
     # The zoom goes in a figure of its own, part of Fig. 10 (fig10_zoom.png).
     n = s["q_m"].shape[1]
     log.draw("fig10_zoom.png", 10, s, f"case 2, acceleration, zoom {window[0]:.1f}–{window[1]:.1f} s", [
-        (f"joint {j + 1} (rad/s²)", [("ddq_s", _j(s["ddq_s"], j), "slave (sensor)", SLAVE, "-"),
+        (f"joint {j + 1} acceleration (rad/s²)", [("ddq_s", _j(s["ddq_s"], j), "slave (sensor)", SLAVE, "-"),
                                      ("ddq_hat", _j(s["ddq_hat"], j), "observer", EST2, "--")]) for j in range(n)],
         xlim=window)
 
 
-def draw_feedforward(runs: dict[tuple[str, str], Result], out: Path) -> dict[str, object]:
-    """Tracking error ``q_s − K_p q_m(t − T)`` with eq. 9 exact and as printed, one panel per case."""
-    keys = [c.key for c in CASES]
-    fig, axes = plt.subplots(len(keys), 1, figsize=(9, 1.9 * len(keys) + 0.7), squeeze=False)
+def draw_feedforward(runs: dict[tuple[str, str], Result], out: Path,
+                     keep: dict[str, Figure] | None = None) -> dict[str, object]:
+    """Tracking error ``q_s − K_p q_m(t − T)`` with eq. 9 exact and as printed, one panel per case
+    (``keep``: the Figure, left open, under its file name)."""
+    fig, axes = plt.subplots(len(CASES), 1, figsize=(10.5, 2.1 * len(CASES) + 0.7), squeeze=False)
     drawn = {}
-    for ax, key in zip(axes[:, 0], keys, strict=True):
+    for ax, case in zip(axes[:, 0], CASES, strict=True):
+        key = case.key
         for ff, color in (("exact", "tab:red"), ("paper", "tab:gray")):
             r = runs[(key, ff)]
             if r.error:
@@ -275,24 +304,24 @@ def draw_feedforward(runs: dict[tuple[str, str], Result], out: Path) -> dict[str
             ax.plot(s["t"][::step], e[::step], color=color, lw=0.9, label=f"eq. 9 {ff}")
             drawn[f"{key}/{ff}"] = {"points": int(len(e)), "max": float(np.max(e))}
         ax.set_yscale("log")
-        ax.set_ylabel(key, fontsize=8)
+        ax.set_ylabel("$|q_s - q_m(t-T)|$ (rad)", fontsize=8)
+        ax.set_title(case.label, fontsize=8, loc="left")
+        ax.set_xlabel("time (s)", fontsize=8)  # the cases differ in length: each panel has its own time axis
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="upper right")
-    axes[-1, 0].set_xlabel("time (s)")
+        legend_outside(ax)
     fig.suptitle("|q_s − q_m(t − T)| (rad): eq. 9 with f_h^d (exact) and without (as printed)", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(out / "feedforward.png", dpi=100)
-    plt.close(fig)
+    save(fig, out / "feedforward.png", dpi=100, keep=keep)
     return {"caption": "Tracking error with both feed-forwards of eq. 9, every case", "series": drawn}
 
 
-def draw_llewellyn(out: Path) -> dict[str, object]:
-    """``L(ω)`` of eq. 39 with Table 1's gains at ``T = 0.365 s`` and the paper's ``T = 2 s``."""
+def draw_llewellyn(out: Path, keep: dict[str, Figure] | None = None) -> dict[str, object]:
+    """``L(ω)`` of eq. 39 with Table 1's gains at ``T = 0.365 s`` and the paper's ``T = 2 s``
+    (``keep``: the Figure, left open, under its file name)."""
     sc = load("paper-1dof-delay")
     g = stability.gains_of(sc)[0]
     tm, _ = stability.t_max(g, sc.llewellyn_band_hz)
     w = np.linspace(0.01, 2 * math.pi * 10.0, 4000)
-    fig, ax = plt.subplots(figsize=(8, 3.2))
+    fig, ax = plt.subplots(figsize=(9, 3.2))
     drawn = {}
     for T, color in ((tm, "tab:blue"), (2.0, "tab:red")):
         L = stability.margin(g, w, T)
@@ -300,13 +329,12 @@ def draw_llewellyn(out: Path) -> dict[str, object]:
         drawn[f"T={T:.3g}"] = {"points": int(len(L)), "min": float(L.min()), "max": float(L.max())}
     ax.axhline(0, color="k", lw=0.6)
     ax.set_xlabel("frequency (Hz)")
-    ax.set_ylabel("L(ω), eq. 39")
+    # L(ω) is a ratio of impedances (the passive term: C̄_m C̄_s ω² over the slave's impedance squared).
+    ax.set_ylabel("L(ω), eq. 39 (dimensionless)")
     ax.set_title("Llewellyn margin, Table 1 gains: ≥ 0 certifies absolute stability", fontsize=9)
-    ax.legend(fontsize=8)
+    legend_outside(ax)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(out / "llewellyn.png", dpi=100)
-    plt.close(fig)
+    save(fig, out / "llewellyn.png", dpi=100, keep=keep)
     return {"caption": "Eq. 39 on [0, 10] Hz for Table 1", "series": drawn}
 
 
@@ -636,7 +664,9 @@ def _figure_sentences(cm: dict, g) -> dict[str, str]:  # noqa: ANN001
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="teleop reproduce", description=__doc__.splitlines()[0])
+    from teleop_lab.shared.scenario_flags import parser  # plain-text help; only the command line needs it
+
+    ap = parser("teleop reproduce", __doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a few seconds per case (CI)")
     ap.add_argument("--out", type=Path, default=Path("docs"),
                     help="folder for results.md; figures go to OUT/figures (default: %(default)s)")

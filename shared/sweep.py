@@ -13,7 +13,7 @@ error, force tracking error, position drift, and the channel energy a passivity 
 writes, :mod:`shared.record.experiment_record`, so ``teleop report`` judges it by the same code)
 and that run's ``metrics.json``. Plots (``tracking.png``, ``force.png``,
 ``energy.png``): one line per controller against delay, the Llewellyn ``T_max`` of the ismc gains
-(eq. 39) and the P+d condition's ``T̄`` marked.
+(eq. 39) marked when an ismc law ran and the P+d condition's ``T̄`` when pd did.
 
 The grid runs on a spawn-safe :mod:`multiprocessing` pool (``--jobs``, default: the machine's
 cores); rows are sorted, and no wall-clock figure enters the CSV, so a seeded grid gives the same
@@ -22,7 +22,6 @@ file every time.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
@@ -32,6 +31,7 @@ import sys
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from tqdm import tqdm
@@ -41,10 +41,14 @@ from teleop_lab.shared.analysis import metrics as M
 from teleop_lab.shared.analysis import stability
 from teleop_lab.shared.analysis.series import Recorder
 from teleop_lab.shared.blocks import pd_controller
-from teleop_lab.shared.factory import CONTROLLERS, force_scale, matrix, pd_params
+from teleop_lab.shared.factory import CONTROLLERS, base_dir, force_scale, make_robot, matrix, pd_params
+from teleop_lab.shared.loop import warm_up
 from teleop_lab.shared.record.experiment_record import write_experiment_record
 from teleop_lab.shared.results import Result, SimulationError, jsonable
 from teleop_lab.shared.scenario import Scenario, ScenarioError, load
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 # The comparison needs a few fields beyond the experiment's series (shared.analysis.series).
 EXTRA_MASTER = {"tau_port_m": "tau_port", "f_fb": "f_fb", "e_in_m": "e_in", "e_out_m": "e_out"}
@@ -206,6 +210,11 @@ def run_grid(scenario: str, controllers: Sequence[str], delays: Sequence[float],
         collect(map(_work_reference, refs))
         collect(map(_work_delayed, [(t, ref_series[(t.controller, t.seed)]) for t in delayed]))
     else:
+        # Compiled (or loaded) here once, before the workers start: on a machine's first run each
+        # spawned worker would otherwise compile the site steps on its own, about 90 s apiece.
+        seconds, compiled = warm_up()
+        if compiled:
+            print(f"compiled the site steps in {seconds:.0f} s (cached for the next run)", file=sys.stderr)
         # spawn: no fork of a process that has numba and pinocchio loaded; workers re-import.
         with mp.get_context("spawn").Pool(jobs) as pool:
             collect(pool.imap_unordered(_work_reference, refs))
@@ -234,25 +243,37 @@ def limits(scenario: str) -> dict[str, float]:
             "pd_t_max_s": pd_controller.t_max(pd_params(sc, n))}
 
 
-def plot(rows: list[dict[str, object]], out: Path, marks: dict[str, float], title: str) -> dict[str, list[str]]:
+def plot(rows: list[dict[str, object]], out: Path, marks: dict[str, float], title: str,
+         keep: dict[str, Figure] | None = None) -> dict[str, list[str]]:
     """``tracking.png``, ``force.png``, ``energy.png``: mean over seeds per controller against delay
-    (bars: min to max); unstable runs are drawn as crosses at the top of the panel."""
+    (bars: min to max); unstable runs are drawn as crosses at the top of the panel, a stable run
+    without the value (shorter than its settling time) draws nothing.
+
+    Marks only what ran: Llewellyn's ``T_max`` (the ismc gains) when ismc or ismc-fd is in the
+    rows, the P+d condition's ``T̄`` when pd is. ``keep``: the Figures, left open, by file name.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    panels = {"tracking.png": [("ref_nrmse", "position NRMSE vs delay-free run"),
-                               ("tracking_nrmse_free", "NRMSE vs delayed master, free motion"),
+    from teleop_lab.shared.analysis.figures import legend_outside, save
+
+    panels = {"tracking.png": [("ref_nrmse", "position NRMSE vs\ndelay-free run (dimensionless)"),
+                               ("tracking_nrmse_free", "NRMSE vs delayed master,\nfree motion (dimensionless)"),
                                ("drift", "position drift (rad)")],
-              "force.png": [("force_rmse", "force error RMS (N m or N)")],
+              "force.png": [("force_rmse", f"force error RMS ({force_unit_of(rows)})")],
               "energy.png": [("energy_min", "min channel energy (J)"), ("energy_final", "final channel energy (J)")]}
     drawn: dict[str, list[str]] = {}
     controllers = sorted({str(r["controller"]) for r in rows})
+    shown = [(marks["llewellyn_t_max_s"], "--", "Llewellyn $T_{max}$ (ismc, eq. 39)",
+              bool({"ismc", "ismc-fd"} & set(controllers))),
+             (marks["pd_t_max_s"], ":", "P+d condition $\\bar T$", "pd" in controllers)]
     for png, metrics_ in panels.items():
-        fig, axes = plt.subplots(len(metrics_), 1, figsize=(7.5, 2.6 * len(metrics_) + 0.6), squeeze=False,
+        fig, axes = plt.subplots(len(metrics_), 1, figsize=(9, 2.6 * len(metrics_) + 0.6), squeeze=False,
                                  sharex=True)
         for ax, (key, label) in zip(axes[:, 0], metrics_, strict=True):
+            finite = 0
             for c in controllers:
                 pts: dict[float, list[float]] = {}
                 bad: set[float] = set()
@@ -260,34 +281,54 @@ def plot(rows: list[dict[str, object]], out: Path, marks: dict[str, float], titl
                     if r["controller"] != c:
                         continue
                     d, v = float(r["delay_s"]), float(r[key])  # type: ignore[arg-type]
-                    if not r["stable"] or not math.isfinite(v):
+                    if not r["stable"]:
                         bad.add(d)
-                    else:
+                    elif math.isfinite(v):  # a stable run without the value (too short) draws nothing
                         pts.setdefault(d, []).append(v)
+                finite += len(pts)
                 ds = sorted(pts)
                 mean = [float(np.mean(pts[d])) for d in ds]
                 lo = [mean[i] - min(pts[d]) for i, d in enumerate(ds)]
                 hi = [max(pts[d]) - mean[i] for i, d in enumerate(ds)]
-                ax.errorbar(ds, mean, yerr=[lo, hi], marker="o", ms=3, lw=1.2, capsize=2, label=c,
-                            color=COLORS.get(c))
+                # The line carries the legend entry; its min-max bars beside it are unlabelled.
+                ax.plot(ds, mean, "-", marker="o", ms=3, lw=1.2, label=c, color=COLORS.get(c))
+                ax.errorbar(ds, mean, yerr=[lo, hi], fmt="none", capsize=2, lw=1.0, ecolor=COLORS.get(c))
                 if bad:
-                    ax.plot(sorted(bad), [1.0] * len(bad), "x", color=COLORS.get(c), transform=ax.get_xaxis_transform())
-            for mark, style, name in ((marks["llewellyn_t_max_s"], "--", "Llewellyn $T_{max}$ (ismc, eq. 39)"),
-                                      (marks["pd_t_max_s"], ":", "P+d condition $\\bar T$")):
-                if math.isfinite(mark):
+                    ax.plot(sorted(bad), [1.0] * len(bad), "x", color=COLORS.get(c), label=f"{c}: unstable",
+                            transform=ax.get_xaxis_transform())
+            for mark, style, name, ran in shown:
+                if ran and math.isfinite(mark):
                     ax.axvline(mark, ls=style, color="k", lw=0.9, label=name)
             if key.startswith("energy"):
                 ax.axhline(0.0, color="gray", lw=0.6)
+            if not finite:
+                ax.text(0.5, 0.5, f"no stable run has a finite {key}", transform=ax.transAxes, ha="center",
+                        fontsize=8, color="gray")
             ax.set_ylabel(label, fontsize=8)
             ax.grid(alpha=0.3)
-        axes[0, 0].legend(fontsize=7, ncol=3)
+        # One legend, outside the data, holding every labelled line of every panel once.
+        entries: dict[str, object] = {}
+        for ax in axes[:, 0]:
+            for handle, text in zip(*ax.get_legend_handles_labels(), strict=True):
+                entries.setdefault(text, handle)
+        legend_outside(axes[0, 0], handles=list(entries.values()), labels=list(entries))
         axes[-1, 0].set_xlabel("one-way delay T (s)")
         fig.suptitle(f"{title}: {png.removesuffix('.png')} against delay", fontsize=10)
-        fig.tight_layout()
-        fig.savefig(out / png, dpi=110)
-        plt.close(fig)
+        save(fig, out / png, keep=keep)
         drawn[png] = [key for key, _ in metrics_]
     return drawn
+
+
+def force_unit_of(rows: list[dict[str, object]]) -> str:
+    """The unit of the force metrics of ``rows``: that of their scenario's slave task space."""
+    # Here, not at the top: the grid's spawned workers import this module and never draw.
+    from teleop_lab.shared.analysis.figures import force_unit
+
+    names = {str(r["scenario"]) for r in rows}
+    if len(names) != 1:
+        raise ValueError(f"rows of {len(names)} scenarios ({sorted(names)}): a plot is of one")
+    sc = load(names.pop())
+    return force_unit(make_robot(sc.slave.robot, "slave", base_dir(sc)).task_dim)
 
 
 def ranking(rows: list[dict[str, object]], delay: float, key: str = "ref_nrmse") -> list[tuple[str, float]]:
@@ -301,16 +342,20 @@ def ranking(rows: list[dict[str, object]], delay: float, key: str = "ref_nrmse")
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="teleop sweep", description=__doc__.splitlines()[0])
+    from teleop_lab.shared.scenario_flags import parser  # plain-text help; only the command line needs it
+
+    ap = parser("teleop sweep", __doc__.splitlines()[0])
     ap.add_argument("--scenario", default="paper-1dof", help="built-in name or TOML file (default: %(default)s)")
-    ap.add_argument("--delays", type=float, nargs="+", default=[0.05, 0.25, 0.5, 1.0, 2.0],
-                    help="one-way delays T in s (T = 0 always runs, as the reference)")
-    ap.add_argument("--controllers", nargs="+", default=list(CONTROLLERS), choices=CONTROLLERS)
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
+    ap.add_argument("--delays", type=float, nargs="+", default=[0.05, 0.25, 0.5, 1.0, 2.0], metavar="T",
+                    help="one-way delays T in s (T = 0 always runs, as the reference; default: %(default)s)")
+    ap.add_argument("--controllers", nargs="+", default=list(CONTROLLERS), choices=CONTROLLERS, metavar="LAW",
+                    help=f"control laws to compare: {', '.join(CONTROLLERS)} (default: all)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0], metavar="SEED",
+                    help="seeds of sensors, channel and random signals; each runs every case (default: %(default)s)")
     ap.add_argument("--duration", type=float, help="simulated seconds per run (default: the scenario's)")
     ap.add_argument("--jobs", type=int, help="worker processes (default: the machine's cores)")
-    ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--out", type=Path, required=True, help="folder for the CSV, the plots and the runs")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--no-records", action="store_true",
                     help="skip each run's runs/<controller>_T<delay>_seed<seed>/record.mcap and metrics.json")
     args = ap.parse_args(argv)
