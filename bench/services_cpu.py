@@ -205,9 +205,10 @@ def floor() -> dict:
 def demo(*extra: str) -> dict:
     """CPU, loops, latency and delay error of ``teleop demo`` with ``extra`` flags (module docstring, 2-3)."""
     port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "teleop_lab.shared.cli", "demo", *extra, "--delay", "0",
-                             "--router-port", str(port), "--web-port", str(free_port())], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    argv = ["-m", "teleop_lab.shared.cli", "demo", *extra, "--delay", "0", "--router-port", str(port),
+            "--web-port", str(free_port())]
+    proc = subprocess.Popen([sys.executable, *argv], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, start_new_session=True)
     try:
         for line in proc.stdout:  # type: ignore[union-attr]
             if "all services up" in line:
