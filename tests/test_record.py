@@ -229,7 +229,16 @@ def test_live_recorder_killed_with_sigkill_keeps_all_but_the_last_second(service
         # Started when its log line says so, then let it record for a while.
         line = proc.stderr.readline()
         assert "recording" in line, line
-        time.sleep(3.0)
+        # Until its file holds 600 master states (read as a crash would leave it), however long a
+        # starved host takes: a fixed 3 s saw fewer on a loaded run.
+        end = time.monotonic() + 120.0
+        while time.monotonic() < end:
+            time.sleep(1.0)
+            try:
+                if len(read_record(out).messages.get("/master/state", [])) >= 600:
+                    break
+            except ValueError:
+                pass  # nothing whole written yet
     finally:
         t_kill = time.time()
         proc.send_signal(signal.SIGKILL)
@@ -238,7 +247,7 @@ def test_live_recorder_killed_with_sigkill_keeps_all_but_the_last_second(service
     assert not rec.finalized  # no summary, no footer: read front to back
     assert rec.metadata["teleop"]["kind"] == "live"
     msgs = rec.messages["/master/state"]
-    assert len(msgs) > 500
+    assert len(msgs) >= 600
     lost_s = t_kill - msgs[-1].publish_time * 1e-9
     # Flushed every 0.5 s (+ one 20 ms drain); 1.5 s leaves room for a starved writer thread.
     assert lost_s < 1.5, f"the record ends {lost_s:.2f} s before the kill"
@@ -248,13 +257,14 @@ def test_live_recorder_killed_with_sigkill_keeps_all_but_the_last_second(service
 
 def test_report_of_a_live_record(services: str, tmp_path: Path) -> None:
     out = tmp_path / "live.mcap"
-    proc = _teleop("record", "-e", services, "--out", str(out), "--duration", "3", stdout=subprocess.DEVNULL)
+    proc = _teleop("record", "-e", services, "--out", str(out), "--duration", "5", stdout=subprocess.DEVNULL)
     assert proc.wait(timeout=120) == 0
     write_report(out, tmp_path / "report")
     m = json.loads((tmp_path / "report" / "metrics.json").read_text())
     assert m["source"]["kind"] == "live" and m["delay_s"] == 0.25
-    # dt is the median send period: 1 ms idle, 2.1 ms seen under a load of 30 (no timing assert).
-    assert m["steps"] > 500 and m["dt_s"] > 0
+    # dt is the median send period: 1 ms idle, 2.1 ms seen under a load of 30 (no timing assert);
+    # the report judges every slave state the record holds (a count, not a rate).
+    assert m["steps"] == len(read_record(out).messages["/slave/state"]) and m["steps"] > 100 and m["dt_s"] > 0
     assert m["tracking_nrmse"] is not None and m["tracking_nrmse"] < 1.0
     assert (tmp_path / "report" / "positions.png").exists()
 

@@ -107,11 +107,12 @@ def test_realtime_delay_is_a_floor_and_nothing_is_lost(stack: Callable[..., Stac
     ages: list[float] = []
     sub = s.session.declare_subscriber(K.link_master_state, lambda x: ages.append(
         time.time() - peek_header(x.payload.to_bytes()).t_send))
-    time.sleep(4.0)
+    # Until 500 have come, however long a starved host takes (a loaded fresh-clone run saw 290 in 4 s).
+    wait_for(lambda: len(ages) >= 500, 120.0)
     sub.undeclare()
     netem = s.stats.get("netem")[-1]["master/state"]
     # Whatever the host: never early, and the proxy dropped nothing it was not told to.
-    assert len(ages) > 400 and min(ages) >= DELAY
+    assert len(ages) >= 500 and min(ages) >= DELAY
     assert netem["dropped"] == 0 and netem["received"] == netem["released"] + netem["held"]
 
 
