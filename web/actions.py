@@ -226,8 +226,8 @@ class Actions:
                                    damping=self.wall.damping)
             self.wall_version += 1
         state = "on" if enabled else "off"
-        return Notice(True, f"wall {state} at {position:g} {t.position_unit}, {stiffness:g} {t.stiffness_unit} "
-                            "sent to the slave (it logs a refusal; see its stats)")
+        return Notice(True, f"wall {state} at {position:g} {t.position_unit}, {stiffness:g} {t.stiffness_unit}: "
+                            "sent; waiting for the slave to confirm")
 
     def set_observer(self, kind: str) -> Notice:
         """Switch the slave's velocity estimator."""
@@ -235,7 +235,7 @@ class Actions:
             return Notice(False, f"observer {kind!r}: must be one of {', '.join(OBSERVERS)}; nothing sent")
         self.bus.configure_slave({"observer": kind})
         self.observer = kind
-        return Notice(True, f"slave estimator: {kind}")
+        return Notice(True, f"estimator {kind}: sent; waiting for the slave to confirm")
 
     def set_controller(self, kind: str) -> Notice:
         """Switch both sites to the control law ``kind``: a reset with the new law.

@@ -25,6 +25,7 @@ from teleop_lab.shared.factory import CONTROLLERS, make_robot
 from teleop_lab.shared.messages import MasterState, SlaveState, SlaveTruth
 from teleop_lab.shared.robots import Robot
 from teleop_lab.shared.scenario import Scenario, ScenarioError, load
+from teleop_lab.shared.scenario_flags import PlainHelpFormatter
 from teleop_lab.shared.transport.keys import Keys
 from teleop_lab.shared.transport.zenoh_cli import (
     add_zenoh_arguments,
@@ -32,9 +33,11 @@ from teleop_lab.shared.transport.zenoh_cli import (
     install_stop_handlers,
     keys_from_args,
 )
+from teleop_lab.web import framing
 from teleop_lab.web import scene as sc
 from teleop_lab.web.actions import OBSERVERS, PRESETS, Actions, Notice, Task, format_netem
 from teleop_lab.web.bus import Bus
+from teleop_lab.web.export import plots_csv, readout
 from teleop_lab.web.plots import LivePlot, PlotSpec
 from teleop_lab.web.record import WebRecorder
 from teleop_lab.web.replay import ReplayPanel
@@ -52,6 +55,17 @@ the slave to be. Arrows: green = your force; red = the slave's contact force on 
 purple = that force reflected back to you (it left the slave *T* ago).
 """
 
+REPLAY_INTRO = """\
+**Replay of a recorded run** (not live).
+**Blue: the master**, **orange: the slave**, as they were recorded; the grey **ghost** is where
+the delayed command told the slave to be. Arrows: green = the operator's force; red = the
+slave's contact force on the wall; purple = that force reflected back to the master.
+
+**To move in time:** the *Replay* folder below: drag the time slider, *Play/Pause*, *Speed*.
+The plots restart at every seek. Nothing here drives the robots: the controls of a live run are
+hidden while the record plays.
+"""
+
 HOW = """\
 - **Input**: instead of the gizmo, a preset force on the master's hand: *sine* (the paper's
   Input 1), *random* band-limited with a seed (Input 2), *step*, or *off*. **Let go** = off.
@@ -66,11 +80,23 @@ HOW = """\
   below the button; open it in Foxglove, `teleop report` or `teleop replay`).
 - **Replay**: shown while `teleop replay` plays a record under this page's prefix: a time slider,
   play/pause and speed; the live-only controls are hidden meanwhile.
-- Plots (right): the last 10 s. Position: master now, master delayed (what the slave tracks),
-  slave. Velocity: true, observer estimate, finite difference. Force: contact vs reflected.
+- Plots (right): the last 10 s. Position: master now, slave, master delayed (what the slave
+  tracks, dash-dotted). Velocity: true, observer estimate, finite difference. Force: contact vs
+  reflected. Above them: the tracking error and the delay each way, *Pause plots*, and *Export
+  plots (CSV)* (a download to this browser). *Download recording* (Run) sends the last record.
 """
 
 MASTER_HEX, DELAYED_HEX, SLAVE_HEX = "#2d6edc", "#8a8a8a", "#eb781e"
+
+# The labels' longest texts ("MASTER · your side · ismc-fd", "SLAVE · ismc-fd · HOLD (watchdog)"),
+# and the size of one character and of a line at font_screen_scale 1.0 (measured in Chromium at
+# 1.3: 8.1 px and 22 px; scaled and rounded up): the camera keeps that much room around each
+# label's anchor. At 1.3 the two labels overlapped in the 500 px canvas a 1280x720 screen leaves
+# between the panels (tests/test_web_view.py checks that they stand apart).
+LABEL_CHARS = {"master": 28, "slave": 33}
+LABEL_CHAR_PX, LABEL_HEIGHT_PX = 7.0, 20.0
+# The slave reports an applied or refused setting in its stats (once a second): wait this long.
+CONFIRM_S = 5.0
 
 
 class WebApp:
@@ -112,6 +138,10 @@ class WebApp:
         self._resets = 0
         self._jumps = 0
         self._replaying = False
+        # A slave setting sent and not yet confirmed: (what, configs, refusals, sent at, client).
+        self._pending: tuple[str, int, int, float, viser.ClientHandle | None] | None = None
+        self.plots_paused = False
+        self._plot_lock = threading.Lock()
         self._kinds: dict[str, str | None] = {}  # the law each site reports it runs (web.status.running)
         self._build_scene()
         self._build_gui()
@@ -132,9 +162,9 @@ class WebApp:
         self.master_base = np.array([-1.45 * R, 0.0, 0.0])
         self.slave_base = np.array([1.05 * R, 0.0, 0.0])
         mid = (self.master_base + self.slave_base) / 2 + np.array([0.5 * R, 0.0, 0.0])
-        s.add_grid("/ground", width=8 * R, height=5 * R, cell_size=0.1 * R if R < 0.3 else 0.1,
-                   section_size=0.5 * R if R < 0.3 else 0.5, position=(mid[0], 0.2 * R, -0.05 * R),
-                   plane_color=(245, 245, 240), plane_opacity=0.6)
+        self.ground = s.add_grid("/ground", width=8 * R, height=5 * R, cell_size=0.1 * R if R < 0.3 else 0.1,
+                                 section_size=0.5 * R if R < 0.3 else 0.5, position=(mid[0], 0.2 * R, -0.05 * R),
+                                 plane_color=(245, 245, 240), plane_opacity=0.6)
         s.add_frame("/master", show_axes=False, position=tuple(self.master_base))
         s.add_frame("/slave", show_axes=False, position=tuple(self.slave_base))
         self.master_view = sc.RobotView(self.server, self.master_robot, "/master/arm", sc.MASTER_COLOR, size=R)
@@ -149,10 +179,11 @@ class WebApp:
         # Labels over the robots, joined by the network: where the delay is, and how big.
         top = 0.8 * R
         over = np.array([0.2 * R, 0.1 * R, top])
+        self._label_offset = over
         self.master_label = s.add_label("/master/label", "MASTER · your side", position=tuple(over),
-                                        anchor="bottom-center", font_screen_scale=1.3)
+                                        anchor="bottom-center", font_screen_scale=1.0)
         self.slave_label = s.add_label("/slave/label", "SLAVE · remote robot", position=tuple(over),
-                                       anchor="bottom-center", font_screen_scale=1.3)
+                                       anchor="bottom-center", font_screen_scale=1.0)
         a = self.master_base + over + np.array([0.45 * R, 0.0, 0.0])
         b = self.slave_base + over - np.array([0.45 * R, 0.0, 0.0])
         s.add_line_segments("/network/line", np.array([[a, b]]), (130, 130, 130), thickness=0.01 * R)
@@ -174,10 +205,58 @@ class WebApp:
         self.gizmo.on_update(self._on_gizmo)
         self._wall_handle: viser.BoxHandle | None = None
         self._draw_wall()
-        centre = (self.master_base + self.slave_base) / 2 + np.array([0.4 * R, 0.2 * R, 0.15 * R])
-        self.server.initial_camera.look_at = tuple(centre)
-        self.server.initial_camera.position = tuple(centre + np.array([0.0, -3.2 * R, 3.0 * R]))
-        self.server.initial_camera.fov = 50.0 * math.pi / 180.0
+        self._fov = 50.0 * math.pi / 180.0
+        # Until a browser reports its canvas: framed for a 1280x720 screen's canvas between the
+        # panels (about 500x720); then each browser gets its own (see _frame_client).
+        position, look_at = self._framing(500, 720)
+        self.server.initial_camera.look_at = tuple(look_at)
+        self.server.initial_camera.position = tuple(position)
+        self.server.initial_camera.fov = self._fov
+        self._framed: dict[int, tuple[int, int]] = {}
+        self.server.on_client_connect(self._on_connect)
+        self.server.on_client_disconnect(lambda client: self._framed.pop(client.client_id, None))
+
+    def _keep_in_view(self) -> list[framing.Keep]:
+        """What every view must show: both robots' workspaces, their labels, the wall."""
+        R = self.size
+        keep: list[framing.Keep] = []
+        for base in (self.master_base, self.slave_base):
+            for dx, dy, dz in ((-1, 0, 0), (1, 0, 0), (0, -1, 0), (0, 1, 0), (0, 0, 0.3)):
+                keep.append(framing.Keep(tuple(base + R * np.array([dx, dy, dz]))))
+        for base, width in ((self.master_base, LABEL_CHARS["master"]), (self.slave_base, LABEL_CHARS["slave"])):
+            # Labels are drawn at a fixed pixel size, anchored at their bottom centre.
+            half = 0.5 * width * LABEL_CHAR_PX
+            keep.append(framing.Keep(tuple(base + self._label_offset), left=half, right=half, up=LABEL_HEIGHT_PX))
+        pos, q, dims = sc.wall_box(self.actions.wall, self.slave_robot, self.size)
+        rot = _rotation(q)
+        for corner in np.array(np.meshgrid([-0.5, 0.5], [-0.5, 0.5], [-0.5, 0.5])).T.reshape(-1, 3):
+            keep.append(framing.Keep(tuple(self.slave_base + pos + rot @ (corner * np.asarray(dims)))))
+        return keep
+
+    def _framing(self, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+        R = self.size
+        return framing.frame(self._keep_in_view(), (0.0, -3.2 * R, 3.0 * R), self._fov, width, height)
+
+    def _on_connect(self, client: viser.ClientHandle) -> None:
+        client.camera.on_update(self._frame_client)
+
+    def _frame_client(self, camera: viser.CameraHandle) -> None:
+        """Frame the scene for this browser's canvas, once per canvas size.
+
+        Only when the size changes (a first report, a resized window): a user who orbits or zooms
+        keeps the view they chose.
+        """
+        size = (camera.image_width, camera.image_height)
+        cid = camera.client.client_id
+        if size[0] < 2 or size[1] < 2 or self._framed.get(cid) == size:
+            return
+        self._framed[cid] = size
+        position, look_at = self._framing(*size)
+        with camera.client.atomic():
+            camera.fov = self._fov
+            # Position first: viser's position setter moves the look-at point along with it.
+            camera.position = tuple(position)
+            camera.look_at = tuple(look_at)
 
     def _draw_wall(self) -> None:
         wall = self.actions.wall
@@ -237,11 +316,12 @@ class WebApp:
             self.wall_pos = g.add_number(f"Wall position ({t.position_unit})", float(w.position), step=0.01)
             self.wall_k = g.add_number(f"Wall stiffness ({t.stiffness_unit})", float(w.stiffness), step=1.0)
             apply_wall = g.add_button("Apply wall")
-            apply_wall.on_click(lambda e: self._show(self.actions.set_wall(
+            apply_wall.on_click(lambda e: self._await_slave(self.actions.set_wall(
                 bool(self.wall_on.value), float(self.wall_pos.value), float(self.wall_k.value)), e.client))
             self.observer = g.add_dropdown("Observer", OBSERVERS, initial_value=self.scenario.observer.kind
                                            if self.scenario.observer.kind in OBSERVERS else OBSERVERS[0])
-            self.observer.on_update(lambda e: self._show(self.actions.set_observer(self.observer.value), e.client))
+            self.observer.on_update(lambda e: self._await_slave(self.actions.set_observer(self.observer.value),
+                                                                e.client))
         self.run_folder = g.add_folder("Run", expand_by_default=True)
         with self.run_folder:
             self.controller = g.add_dropdown("Controller", CONTROLLERS, initial_value=self.scenario.controller)
@@ -255,6 +335,8 @@ class WebApp:
             self.rec_button.on_click(self._on_record)
             self.rec_md = g.add_markdown(f"*Record: not recording (MCAP files go to "
                                          f"`{self.recorder.record_dir.resolve()}`)*")
+            self.download = g.add_button("Download recording", icon=viser.Icon.DOWNLOAD, disabled=True)
+            self.download.on_click(self._on_download)
         with g.add_folder("How to use", expand_by_default=False):
             g.add_markdown(HOW)
 
@@ -262,10 +344,16 @@ class WebApp:
         n = self.n
         joint = "joint"
         with panel.add_tab("Plots", viser.Icon.CHART_LINE):
+            self.readout_md = g.add_markdown(readout(None, delays(self.bus, None, None)))
+            self.pause = g.add_button("Pause plots", icon=viser.Icon.PLAYER_PAUSE)
+            self.pause.on_click(lambda e: self._toggle_pause())
+            self.csv_button = g.add_button("Export plots (CSV)", icon=viser.Icon.DOWNLOAD)
+            self.csv_button.on_click(self._on_csv)
+            # The reference last, so uPlot draws it on top of the slave's trace, dash-dotted.
             self.pos_plots = [LivePlot(self.server, PlotSpec(
-                f"Position, {joint} {j + 1}", "rad", ("master now", "master delayed (q_ref)", "slave"),
-                (MASTER_HEX, DELAYED_HEX, SLAVE_HEX), ((4.0, 4.0), None, None)), rate_hz=self.rate_hz)
-                for j in range(n)]
+                f"Position, {joint} {j + 1}", "rad", ("master now", "slave", "master delayed (q_ref)"),
+                (MASTER_HEX, SLAVE_HEX, DELAYED_HEX), ((4.0, 4.0), None, (9.0, 3.0, 2.0, 3.0)), (1.6, 1.6, 2.2)),
+                rate_hz=self.rate_hz) for j in range(n)]
             self.vel_plots = [LivePlot(self.server, PlotSpec(
                 f"Slave velocity, {joint} {j + 1}", "rad/s", ("true (simulator)", "observer", "finite diff."),
                 ("#333333", "#d6336c", "#20a0a0"), (None, None, (3.0, 3.0))), rate_hz=self.rate_hz)
@@ -298,6 +386,43 @@ class WebApp:
             except Exception:  # noqa: BLE001 - the client may have gone; the panel line is enough
                 pass
 
+    def _await_slave(self, notice: Notice, client: viser.ClientHandle | None) -> None:
+        """Show a slave setting as sent, then (in :meth:`status`) as applied or refused.
+
+        The slave does not answer a config; its stats do: ``counters.configs`` counts each applied
+        setting, ``drops.config`` each refused one (its log gives the reason). The counts at the
+        click are the baseline.
+        """
+        self._show(notice, client)
+        if not notice.ok:
+            return
+        entry = self.bus.stats("slave")
+        stats = entry[1] if entry is not None else {}
+        what = notice.text.split(": sent")[0]
+        self._pending = (what, _count(stats, "counters", "configs"), _count(stats, "drops", "config"),
+                         time.time(), client)
+
+    def _confirm(self, now: float) -> None:
+        if self._pending is None:
+            return
+        what, configs0, drops0, t_sent, client = self._pending
+        entry = self.bus.stats("slave")
+        if entry is not None and entry[0] > t_sent:
+            stats = entry[1]
+            if _count(stats, "counters", "configs") > configs0:
+                self._pending = None
+                self._show(Notice(True, f"{what}: applied by the slave"), client)
+                return
+            if _count(stats, "drops", "config") > drops0:
+                self._pending = None
+                self._show(Notice(False, f"{what}: the slave refused it (its log says why); "
+                                         "nothing changed there"), client)
+                return
+        if now - t_sent > CONFIRM_S:
+            self._pending = None
+            self._show(Notice(False, f"{what}: no word from the slave within {CONFIRM_S:g} s "
+                                     "(its stats did not count it; is it running?)"), client)
+
     async def _on_gizmo(self, event: viser.TransformControlsEvent) -> None:
         # async: viser runs it on its event loop, in order (threadpool callbacks may reorder a
         # drag's updates and send a stale target last). It only publishes: a put does not block.
@@ -313,9 +438,47 @@ class WebApp:
         label = "Stop recording" if st.active else "Start recording"
         if self.rec_button.label != label:
             self.rec_button.label = label
+        saved = st.state == "saved"
+        if self.download.disabled == saved:
+            self.download.disabled = not saved
         text = f"Record: {st.text}" if st.state != "idle" else self.rec_md.content
         if self.rec_md.content != text:
             self.rec_md.content = text
+
+    @property
+    def plots(self) -> list[LivePlot]:
+        """Every live plot, in page order (positions, velocities, forces)."""
+        return [*self.pos_plots, *self.vel_plots, *self.force_plots]
+
+    def _toggle_pause(self) -> None:
+        # Read once per tick by the UI thread, so that every plot stops at the same tick (the CSV
+        # export puts them on one time axis). Paused, the plots keep what they show; sampling goes on.
+        self.plots_paused = paused = not self.plots_paused
+        self.pause.label = "Resume plots" if paused else "Pause plots"
+        self.pause.icon = viser.Icon.PLAYER_PLAY if paused else viser.Icon.PLAYER_PAUSE
+
+    def _on_csv(self, event: viser.GuiEvent) -> None:
+        with self._plot_lock:
+            text, rows = plots_csv(self.plots)
+        if rows == 0:
+            self._show(Notice(False, "no plot data yet; nothing to export"), event.client)
+            return
+        name = time.strftime("teleop-plots-%Y%m%d-%H%M%S.csv")
+        if event.client is not None:
+            event.client.send_file_download(name, text.encode(), save_immediately=True)
+        self._show(Notice(True, f"sent {name}: {rows} samples of {len(self.plots)} plots"), event.client)
+
+    def _on_download(self, event: viser.GuiEvent) -> None:
+        # To this browser, not the server's disk: through an SSH tunnel that is the user's machine.
+        st = self.recorder.status()
+        if st.state != "saved" or st.path is None or not st.path.exists():
+            self._show(Notice(False, "no finished recording to download (stop the recording first)"), event.client)
+            return
+        content = st.path.read_bytes()
+        if event.client is not None:
+            event.client.send_file_download(st.path.name, content, save_immediately=True)
+        self._show(Notice(True, f"sent {st.path.name} ({len(content) / 1e6:.1f} MB) to this browser"),
+                   event.client)
 
     def _set_replaying(self, on: bool) -> None:
         """Hide what only makes sense live (input, network, slave settings, reset, record, gizmo)."""
@@ -324,6 +487,7 @@ class WebApp:
             folder.visible = not on
         self.gizmo.visible = not on
         self.spring.visible = False
+        self.intro_md.content = REPLAY_INTRO if on else INTRO
         self._label_master()
 
     def _label_master(self) -> None:
@@ -389,7 +553,7 @@ class WebApp:
             self._set_replaying(replaying)
         if self.actions.resets != self._resets or self.replay.jumps != self._jumps:
             self._resets, self._jumps = self.actions.resets, self.replay.jumps
-            for p in (*self.pos_plots, *self.vel_plots, *self.force_plots):
+            for p in self.plots:
                 p.clear()
         if self.actions.wall_version != self._wall_version:
             self._wall_version = self.actions.wall_version
@@ -405,13 +569,15 @@ class WebApp:
             # The true velocity only where the simulator publishes it (a real slave has none).
             truth = self.truth if self.truth is not None and now - self._t_truth < 0.5 else None
             for j, p in enumerate(self.pos_plots):
-                p.push(now, np.array([m.q[j], s.q_ref[j], s.q[j]]))
+                p.push(now, np.array([m.q[j], s.q[j], s.q_ref[j]]))
             for j, p in enumerate(self.vel_plots):
                 p.push(now, np.array([truth.dq[j] if truth is not None else np.nan, s.dq_hat[j], s.dq_fd[j]]))
             for k, p in enumerate(self.force_plots):
                 p.push(now, np.array([s.f_e[k], m.f_e_echo[k]]))
-        for p in (*self.pos_plots, *self.vel_plots, *self.force_plots):
-            p.redraw(now)
+        if not self.plots_paused:
+            with self._plot_lock:  # an export reads all plots at one tick
+                for p in self.plots:
+                    p.redraw(now)
 
     def _pose_master(self, m: MasterState) -> None:
         q = np.asarray(m.q, float)
@@ -454,6 +620,10 @@ class WebApp:
         # browser re-render the 3-D view).
         _set_text(self.net_label, network_label(delays(self.bus, m, s)))
         self._show_record()
+        self._confirm(now)
+        text = readout(s if s is not None and now - self._t_slave < 1.0 else None, delays(self.bus, m, s))
+        if self.readout_md.content != text:
+            self.readout_md.content = text
         kinds = running(self.bus, now)
         self._kinds = kinds
         text = f"Running: {controller_text(kinds)}"
@@ -464,7 +634,7 @@ class WebApp:
         if self._replaying and (s is None or now - self._t_slave > 1.0):
             _set_text(self.slave_label, "SLAVE · replay paused" if s is not None else "SLAVE · no data")
         elif s is not None and now - self._t_slave < 1.0 and s.hold:
-            _set_text(self.slave_label, f"SLAVE{law} · HOLD (watchdog: no master messages)")
+            _set_text(self.slave_label, f"SLAVE{law} · HOLD (watchdog)")
         elif s is None or now - self._t_slave > 1.0:
             _set_text(self.slave_label, "SLAVE · no data")
         else:
@@ -472,6 +642,20 @@ class WebApp:
         netem = self.bus.stats("netem")
         if netem is not None and isinstance(netem[1].get("settings"), dict):
             self.net_md.content = f"proxy settings: {format_netem(netem[1]['settings'])}"
+
+
+def _count(stats: dict, group: str, name: str) -> int:
+    """A count from a service's stats JSON (0 when missing)."""
+    v = (stats.get(group) or {}).get(name, 0)
+    return int(v) if isinstance(v, int | float) and not isinstance(v, bool) else 0
+
+
+def _rotation(wxyz: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a viser quaternion (w, x, y, z)."""
+    w, x, y, z = (float(v) for v in wxyz)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
 
 
 def _set_text(label: viser.LabelHandle, text: str) -> None:
@@ -539,7 +723,8 @@ class Page:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="teleop web", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="teleop web", description=__doc__.splitlines()[0],
+                                 formatter_class=PlainHelpFormatter)
     ap.add_argument("--scenario", default="paper-2dof-sine",
                     help="the scenario the services run: a built-in name or a TOML file (default: %(default)s)")
     add_page_arguments(ap)

@@ -95,7 +95,8 @@ class ReplayPanel:
         self._seen = seen
         self.clock = {"t": t, "duration": duration, "playing": playing, "speed": speed,
                       "file": str(clock.get("file", ""))}
-        top = max(duration, 0.01)
+        # Up to the next hundredth: the slider's step, so its end reads 5.26, not 5.254522.
+        top = max(math.ceil(duration * 100.0) / 100.0, 0.01)
         if self.slider.max != top:
             self.slider.max = top
         if now >= self._user_until and abs(float(self.slider.value) - t) >= 0.01:

@@ -89,6 +89,40 @@ def controller_text(kinds: dict[str, str | None]) -> str:
     return text
 
 
+# Where a figure turns from fine to degraded, and from degraded to bad (inclusive upper bounds).
+# Loss: the share of a stream's messages that never arrived here (the proxy's loss setting drops
+# on purpose and counts in it). Overruns: late steps of a 1 kHz loop per second (1/s = 0.1 %).
+LOSS_BANDS = (0.1, 1.0)  # %
+OVERRUN_BANDS = (1.0, 10.0)  # per second
+
+
+def verdict(value: float, bands: tuple[float, float]) -> str:
+    """``fine``, ``degraded`` or ``bad`` for a figure where less is better (``–`` if unknown)."""
+    if not math.isfinite(value):
+        return "–"
+    fine, degraded = bands
+    return "fine" if value <= fine else "degraded" if value <= degraded else "**bad**"
+
+
+def _band(bands: tuple[float, float], unit: str) -> str:
+    return f"fine ≤ {bands[0]:g} {unit}, degraded ≤ {bands[1]:g} {unit}, bad above"
+
+
+def loss_verdict(missed: int, received: int) -> str:
+    """The share lost and its verdict, e.g. ``0.02 %, fine``."""
+    sent = missed + received
+    if sent == 0:
+        return "–"
+    pct = 100.0 * missed / sent
+    return f"{pct:.2g} %, {verdict(pct, LOSS_BANDS)}"
+
+
+def overrun_verdict(per_s: float) -> str:
+    """The verdict on a loop's overruns in its last second, in brackets."""
+    v = verdict(per_s, OVERRUN_BANDS)
+    return f"({v})" if v != "–" else ""
+
+
 def ms(v: float, digits: int = 1) -> str:
     return f"{v:.{digits}f} ms" if math.isfinite(v) else "–"
 
@@ -152,10 +186,9 @@ def status_markdown(bus: Bus, master: MasterState | None, slave: SlaveState | No
     netem = bus.stats("netem")
     lines += ["**Messages**", "", "| stream | rate | lost | notes |", "|---|---|---|---|"]
     mc, sc = bus.master_counter, bus.slave_counter
-    lines.append(f"| master/state (here) | {_rate(mc)} | {mc.missed} | {mc.undecodable} bad, "
-                 f"{mc.restarts} restarts |")
-    lines.append(f"| slave/state (here) | {_rate(sc)} | {sc.missed} | {sc.undecodable} bad, "
-                 f"{sc.restarts} restarts |")
+    for name, c in (("master/state", mc), ("slave/state", sc)):
+        lines.append(f"| {name} (here) | {_rate(c)} | {c.missed} ({loss_verdict(c.missed, c.total)}) | "
+                     f"{c.undecodable} bad, {c.restarts} restarts |")
     if netem is not None:
         for name in ("master/state", "slave/state"):
             s = netem[1].get(name) or {}
@@ -178,10 +211,14 @@ def status_markdown(bus: Bus, master: MasterState | None, slave: SlaveState | No
         stale = " (stale)" if now - t > STALE_S else ""
         drops = sum(v for v in (s.get("drops") or {}).values() if isinstance(v, int | float))
         rows.append(f"| {service}{stale} | {_num(loop, 'p50_ms'):.2f} / {_num(loop, 'p99_ms'):.2f} / "
-                    f"{_num(loop, 'max_ms'):.1f} | {_num(loop, 'overruns'):.0f} "
+                    f"{_num(loop, 'max_ms'):.1f} | {_num(loop, 'overruns'):.0f}/s "
+                    f"{overrun_verdict(_num(loop, 'overruns'))} "
                     f"({_num(loop, 'total_overruns'):.0f}) | {_num(loop, 'work_p99_ms'):.2f} | {drops} |")
     if rows:
         lines += ["**1 kHz loops** (last second)", "",
                   "| service | period p50 / p99 / max ms | overruns (total) | work p99 ms | drops |",
-                  "|---|---|---|---|---|", *rows]
+                  "|---|---|---|---|---|", *rows, "",
+                  f"*Verdicts:* lost messages {_band(LOSS_BANDS, '%')}; overruns {_band(OVERRUN_BANDS, '/s')} "
+                  "(a 1 kHz loop that overruns is late for that step: on the lockstep clock a step waits "
+                  "instead, so there it means only a slow host)."]
     return "\n".join(lines)

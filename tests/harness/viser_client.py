@@ -13,6 +13,7 @@ import time
 from typing import Any
 
 import msgspec
+import numpy as np
 import viser
 import zstandard
 from websockets.sync.client import connect
@@ -50,6 +51,15 @@ class ViserClient:
                 continue
             size, csize = int.from_bytes(raw[:8], "little"), int.from_bytes(raw[8:16], "little")
             window = msgspec.msgpack.decode(self._zstd.decompress(raw[16:16 + csize], max_output_size=size))
+            # viser's hybrid format: numpy arrays travel after the msgpack, 8-byte aligned, and
+            # the messages hold placeholders ({"__binary_index": i, "dtype": ...}) for them.
+            buffers, offset = [], 16 + csize
+            for length in window.get("binaryBufferLengths", ()):
+                offset += (8 - offset % 8) % 8
+                buffers.append(raw[offset:offset + length])
+                offset += length
+            if buffers:
+                window = _resolve(window, buffers)
             with self._lock:
                 for m in window["messages"]:
                     self._apply(m)
@@ -110,3 +120,15 @@ class ViserClient:
 
     def close(self) -> None:
         self.ws.close()
+
+
+def _resolve(obj: Any, buffers: list[bytes]) -> Any:
+    """``obj`` with each binary placeholder replaced by its numpy array (viser's wire format)."""
+    if isinstance(obj, dict):
+        if "__binary_index" in obj:
+            a = np.frombuffer(buffers[obj["__binary_index"]], dtype=np.dtype(obj.get("dtype", "<f8")))
+            return a.reshape(obj["shape"]) if "shape" in obj else a
+        return {k: _resolve(v, buffers) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return type(obj)(_resolve(v, buffers) for v in obj)
+    return obj
