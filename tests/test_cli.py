@@ -234,12 +234,7 @@ def test_version_names_the_package_version() -> None:
         assert proc.stdout.strip().endswith(f"(git {head})")
 
 
-#: ``teleop web``'s parser (web/app.py) is not built with the plain-text formatter yet: its help
-#: still shows the docstring's double backticks (teleop replay, which adds the same page flags, is checked).
-_NOT_HERE = {"web"}
-
-
-@pytest.mark.parametrize("command", sorted(set(COMMANDS) - _NOT_HERE))
+@pytest.mark.parametrize("command", sorted(COMMANDS))
 def test_help_is_plain_text(command: str) -> None:
     proc = teleop(command, "--help", timeout=60)
     assert proc.returncode == 0, proc.stderr
