@@ -96,6 +96,20 @@ def test_record_bad_flag_exits_2(tmp_path: Path, flags: list[str], what: str) ->
 # --- teleop demo: the router keeps its port; every flag checked before anything starts ---------
 
 
+def _time_wait_on(port: int) -> None:
+    """Leave a connection in TIME-WAIT on ``port``, as a stopped router leaves its accepted links: the
+    side that closes first keeps it, so the listening side closes first."""
+    with socket.socket() as listener:
+        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        listener.bind(("127.0.0.1", port))
+        listener.listen()
+        client = socket.create_connection(("127.0.0.1", port))
+        accepted, _ = listener.accept()
+        accepted.close()  # the active close: this end (local port ``port``) goes to TIME-WAIT
+        client.recv(1)  # the FIN has arrived
+        client.close()
+
+
 def test_port_probe_accepts_a_port_held_only_by_time_wait_and_refuses_a_listened_one(tmp_path: Path) -> None:
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -103,10 +117,10 @@ def test_port_probe_accepts_a_port_held_only_by_time_wait_and_refuses_a_listened
     session = open_session(endpoint, mode="client")
     try:
         assert pick_port(port) != port  # the router listens: busy
-        # The router closes first (as when a demo stops): its side of the connection lingers in TIME-WAIT.
-        assert procs.stop(router) == 0
     finally:
         session.close()
+        assert procs.stop(router) == 0
+    _time_wait_on(port)
     with socket.socket() as plain:  # without SO_REUSEADDR, the lingering connection blocks the port
         with pytest.raises(OSError):
             plain.bind(("127.0.0.1", port))
