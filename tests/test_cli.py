@@ -384,3 +384,11 @@ def test_scenario_loader_raises_one_error_holding_every_mistake_of_file_and_over
     # A single mistake reads as before.
     with pytest.raises(ScenarioError, match=r"^channel\.delay = -1\.0: must be >= 0$"):
         load("paper-1dof", {"channel.delay": -1.0})
+
+
+@pytest.mark.parametrize("flag", ["-h", "--version", "experiment --help"])
+def test_output_into_a_closed_pipe_is_no_traceback(flag: str) -> None:
+    # `head -c 0` exits before the program writes: its first write meets a closed pipe.
+    proc = subprocess.run(f"{sys.executable} -m teleop_lab.shared.cli {flag} | head -c 0", shell=True,
+                          capture_output=True, text=True, timeout=60, cwd=ROOT)
+    assert "Traceback" not in proc.stderr and "BrokenPipeError" not in proc.stderr, proc.stderr

@@ -64,6 +64,18 @@ def _usage() -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """``teleop COMMAND ...``: run one command; its exit status (2: a usage or input error)."""
+    try:
+        rc = _main(argv)
+        sys.stdout.flush()  # here, not at interpreter exit, so that a closed pipe is caught below
+        return rc
+    except BrokenPipeError:
+        # Whoever read our output went away (``teleop -h | head``): not the command's error, and no
+        # traceback. Python's own advice: point stdout at /dev/null so the exit's flush stays quiet.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
+
+
+def _main(argv: list[str] | None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help"):
         print(_usage())
