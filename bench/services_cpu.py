@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import socket
 import subprocess
 import sys
@@ -43,6 +42,7 @@ import zenoh
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # a plain `python bench/…` run, without the editable install
 
+from bench.machine import describe  # noqa: E402
 from teleop_lab.shared.codec import peek_header  # noqa: E402
 from teleop_lab.shared.transport import live_metrics as live  # noqa: E402
 from teleop_lab.shared.transport.keys import Keys  # noqa: E402
@@ -244,10 +244,8 @@ def demo(*extra: str) -> dict:
 
 
 def machine() -> str:
-    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                if line.startswith("model name")), "unknown CPU")
-    return (f"`{platform.node()}`: {cpu}, {os.cpu_count()} cores, Python {platform.python_version()}, "
-            f"eclipse-zenoh {version('eclipse-zenoh')}")
+    """The machine line every bench table carries, with the Zenoh version this run used."""
+    return f"{describe()}, eclipse-zenoh {version('eclipse-zenoh')}"
 
 
 def verdict(value: float, aim: float, unit: str = "") -> str:
