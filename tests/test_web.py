@@ -208,9 +208,29 @@ def test_browser_drag_moves_master_and_slave(tmp_path: Path, artifacts: Path) ->
 
             step("scene nodes found")
             def find_gizmo(timeout: float) -> tuple[dict, dict]:
-                """The gizmo's screen geometry and its x arrow (the handle furthest along local x)."""
-                found = wait_for(lambda: (g := page.evaluate(JS_GIZMO, "/master/gizmo")) and g["handles"] and g,
-                                 timeout, "the gizmo's arrows", step=0.5)
+                """The gizmo's screen geometry, once the view holds still, and its x arrow.
+
+                The server frames the view for each browser's canvas once the browser reports it, so
+                the camera moves shortly after the page loads: geometry read before that move is
+                stale (a press there once landed on the y arrow and dragged y). So: two reads 0.5 s
+                apart that agree within half a pixel. The x arrow is the handle furthest along local x.
+                """
+                last: list[dict] = []
+                reads = [0]
+
+                def settled() -> dict | None:
+                    reads[0] += 1
+                    g = page.evaluate(JS_GIZMO, "/master/gizmo")
+                    if not g or not g["handles"]:
+                        return None
+                    points = np.array([g["centre"]] + [h["screen"] for h in g["handles"]])
+                    still = bool(last) and last[-1]["points"].shape == points.shape and \
+                        float(np.max(np.abs(last[-1]["points"] - points))) < 0.5
+                    last[:] = [{"points": points}]
+                    return g if still else None
+
+                found = wait_for(settled, timeout, "the gizmo's arrows, in a view that holds still", step=0.5)
+                step(f"gizmo found, the view still after {reads[0]} reads: centre {found['centre']}")
                 return found, max(found["handles"], key=lambda h: abs(h["local"][0]))
 
             gizmo, x_arrow = find_gizmo(120.0)
