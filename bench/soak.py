@@ -33,7 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bench.machine import describe  # noqa: E402
-from teleop_lab.shared.cli import demo  # noqa: E402
+from teleop_lab.shared.cli import demo, supervisor  # noqa: E402
 from teleop_lab.shared.codec import DecodeError, peek_header  # noqa: E402
 from teleop_lab.shared.transport import live_metrics as live  # noqa: E402
 from teleop_lab.shared.transport.keys import Keys  # noqa: E402
@@ -113,17 +113,17 @@ def main(argv: list[str] | None = None) -> int:
     endpoint = f"tcp/127.0.0.1:{port}"
     keys = Keys()
     stop = threading.Event()
-    children: list[demo.Child] = []
+    children: list[supervisor.Child] = []
     session = None
     load_start = os.getloadavg()
     try:
-        children.append(demo.start("router", ["--listen", endpoint]))
+        children.append(supervisor.spawn("router", ["--listen", endpoint]))
         conn = ["-e", endpoint]
-        children.append(demo.start("netem", [*conn, "--delay", str(args.delay)]))
-        children += [demo.start(n, [*conn, "--scenario", args.scenario]) for n in ("slave", "master")]
+        children.append(supervisor.spawn("netem", [*conn, "--delay", str(args.delay)]))
+        children += [supervisor.spawn(n, [*conn, "--scenario", args.scenario]) for n in ("slave", "master")]
         if not args.headless:
-            children.append(demo.start("web", [*conn, "--scenario", args.scenario, "--port", str(demo.pick_port(8080))],
-                                       threading.Event()))
+            web_args = [*conn, "--scenario", args.scenario, "--port", str(demo.pick_port(8080))]
+            children.append(supervisor.spawn("web", web_args, threading.Event()))
         session = demo._open(endpoint, stop)
         if session is None:
             print("soak: cannot reach the router", file=sys.stderr)
@@ -134,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
         subs = [session.declare_subscriber(k, w) for k, w in watches.items()]
         subs += [session.declare_subscriber(keys.slave_state, slave_kept),
                  session.declare_subscriber(keys.all_stats, stats)]
-        missing = demo.wait_ready(session, keys, {"netem", "slave", "master"}, children, stop)
+        missing = demo.wait_ready(session, keys, {"netem", "slave", "master"}, lambda: supervisor.dead(children), stop)
         if missing:
             print(f"soak: not up: {missing}", file=sys.stderr)
             return 1
@@ -147,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
               flush=True)
         next_print = t0 + 60
         while time.time() < t_end:
-            if (c := demo.dead(children)) is not None:
+            if (c := supervisor.dead(children)) is not None:
                 print(f"soak: {c.name} exited (status {c.proc.returncode}): stopping", file=sys.stderr)
                 break
             now = time.time()
@@ -169,7 +169,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if session is not None:
             session.close()
-        demo.stop_all(children)
+        supervisor.stop_all(children)
     print(report)
     args.out.write_text(report)
     print(f"soak: written {args.out}")

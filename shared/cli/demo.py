@@ -2,25 +2,22 @@
 
 Each program runs as ``python -m teleop_lab.shared.cli <command>`` in its own process group, connected to the
 router on ``tcp/127.0.0.1:<port>``; their output is forwarded line by line as ``[master] ...``.
-Ctrl-C or SIGTERM stops them all (SIGTERM, then SIGKILL after a grace period, within 2 s); so does
-a child that dies unexpectedly, reported, with exit status 1. With ``--duration`` the demo stops
-after that many seconds and prints a summary measured from the streams (shared.transport.live_metrics).
+Ctrl-C or SIGTERM stops them all (SIGTERM, then SIGKILL after a grace period, within 2 s). A child
+that dies is started again (shared.cli.supervisor: backoff, and exit status 1 after 5 crashes of one
+service within 60 s; ``--no-restart``: the first death stops all, exit status 1). With ``--duration``
+the demo stops after that many seconds and prints a summary measured from the streams
+(shared.transport.live_metrics).
 """
 
 from __future__ import annotations
 
 import argparse
-import ctypes
 import json
-import os
-import re
-import signal
 import socket
-import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from collections.abc import Callable
 from pathlib import Path
 
 import msgspec
@@ -28,6 +25,7 @@ import zenoh
 
 from teleop_lab.shared.analysis.series import Recorder
 from teleop_lab.shared.cli.records import unwritable
+from teleop_lab.shared.cli.supervisor import Supervisor, say
 from teleop_lab.shared.loop import warm_up
 from teleop_lab.shared.messages import MasterState, SlaveState, SlaveTruth
 from teleop_lab.shared.scenario import Scenario, ScenarioError, load
@@ -36,17 +34,6 @@ from teleop_lab.shared.transport import live_metrics as live
 from teleop_lab.shared.transport.keys import Keys
 from teleop_lab.shared.transport.lockstep import SeqStream
 from teleop_lab.shared.transport.zenoh_cli import install_stop_handlers
-
-# SIGTERM to SIGKILL. A service has closed its session ~10 ms after SIGTERM; what follows is the
-# interpreter's teardown (0.3-1 s on a loaded 2-core machine, module GC), harmless to cut short. 1 s
-# leaves room in the 2 s budget for the kill, the reaping and the demo's own exit.
-GRACE_S = 1.0
-_print_lock = threading.Lock()
-
-
-def say(name: str, text: str) -> None:
-    with _print_lock:  # one line at a time: several forwarder threads share stdout
-        print(f"[{name}] {text}", flush=True)
 
 
 def pick_port(port: int) -> int:
@@ -69,66 +56,11 @@ def pick_port(port: int) -> int:
     raise OSError("no free TCP port on 127.0.0.1")
 
 
-_libc = ctypes.CDLL(None) if sys.platform == "linux" else None
-
-
-def _child_setup() -> None:
-    # Linux: the child gets SIGTERM if the demo dies without cleaning up (even by SIGKILL): no orphans.
-    if _libc is not None:
-        _libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-
-
-@dataclass
-class Child:
-    name: str
-    proc: subprocess.Popen
-    forwarder: threading.Thread
-
-
-def start(name: str, args: list[str], url_seen: threading.Event | None = None) -> Child:
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "teleop_lab.shared.cli", name, *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True, env=env,
-                            start_new_session=True, preexec_fn=_child_setup)
-
-    def forward() -> None:
-        for line in proc.stdout:  # type: ignore[union-attr]
-            say(name, line.rstrip().removeprefix(f"[{name}] "))  # the services' own log format names them
-            if url_seen is not None and not url_seen.is_set() and (m := re.search(r"https?://\S+", line)):
-                url_seen.set()
-                say("demo", f"web UI at {m.group(0)}")
-
-    thread = threading.Thread(target=forward, name=f"log {name}", daemon=True)
-    thread.start()
-    return Child(name, proc, thread)
-
-
-def stop_all(children: list[Child]) -> None:
-    """SIGTERM every process group, SIGKILL what is left after ``GRACE_S``, reap everything."""
-    # After SIGKILL, wait for the kernel to finish them (bounded, in case one is stuck in the kernel).
-    for sig, wait_s in ((signal.SIGTERM, GRACE_S), (signal.SIGKILL, 3.0)):
-        for c in children:
-            if c.proc.poll() is None:
-                try:
-                    os.killpg(c.proc.pid, sig)
-                except ProcessLookupError:
-                    pass
-        end = time.monotonic() + wait_s
-        for c in children:
-            try:
-                c.proc.wait(max(0.0, end - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                say("demo", f"{c.name} still running {wait_s:g} s after {sig.name}"
-                            + (": killing it" if sig == signal.SIGTERM else ""))
-    for c in children:
-        c.forwarder.join(0.3)
-
-
 #: Seconds the demo waits for its services' liveliness tokens (:func:`wait_ready`).
 READY_S = 90.0
 
 
-def wait_ready(session: zenoh.Session, keys: Keys, names: set[str], children: list[Child],
+def wait_ready(session: zenoh.Session, keys: Keys, names: set[str], failed: Callable[[], object],
                stop: threading.Event, timeout: float = READY_S) -> set[str]:
     """Wait until every service in ``names`` has declared its liveliness token; returns the missing.
 
@@ -136,16 +68,11 @@ def wait_ready(session: zenoh.Session, keys: Keys, names: set[str], children: li
     2-core one it took over 30 s, hence the generous default.
     """
     end, missing = time.monotonic() + timeout, set(names)
-    while missing and not stop.is_set() and time.monotonic() < end and not dead(children):
+    while missing and not stop.is_set() and time.monotonic() < end and not failed():
         replies = session.liveliness().get(keys.all_alive, timeout=1.0)
         missing = names - {str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None}
         time.sleep(0.2 if missing else 0.0)
     return missing
-
-
-def dead(children: list[Child]) -> Child | None:
-    """The first child that has exited, if any."""
-    return next((c for c in children if c.proc.poll() is not None), None)
 
 
 #: The summary's tracking is judged over the last seconds of a ``--duration`` run (the whole run if shorter).
@@ -200,6 +127,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--lockstep", action="store_true",
                     help="run on the lockstep clock: the proxy steps the sites, the run computes what "
                          "teleop experiment computes, at whatever speed the host allows")
+    ap.add_argument("--no-restart", action="store_true",
+                    help="stop all when a service dies (default: restart it, and give up after 5 crashes "
+                         "of one service within 60 s)")
     return ap.parse_args(argv)
 
 
@@ -262,47 +192,47 @@ def main(argv: list[str] | None = None) -> int:
     web = not args.headless
     stop, reason = threading.Event(), []
     install_stop_handlers(stop, reason)
-    children: list[Child] = []
+    sup = Supervisor(restart=not args.no_restart)
     session: zenoh.Session | None = None
     try:
-        children.append(start("router", ["--listen", endpoint]))
+        sup.start("router", ["--listen", endpoint])
         conn = ["-e", endpoint]
         if args.lockstep:
             c = scenario.channel
             clock = ["--clock", "lockstep"]
-            children.append(start("netem", [*conn, *clock, "--delay", repr(delay), "--jitter", repr(c.jitter),
+            sup.start("netem", [*conn, *clock, "--delay", repr(delay), "--jitter", repr(c.jitter),
                                              "--loss", repr(c.loss), "--seed", str(scenario.seed), "--dt",
                                              repr(scenario.dt), "--wait-for", "demo",
                                              *(["--wait-for", "record"] if args.record else []),
-                                             *(["--duration", repr(args.duration)] if args.duration else [])]))
+                                             *(["--duration", repr(args.duration)] if args.duration else [])])
         else:
             clock = []
-            children.append(start("netem", [*conn, "--delay", str(delay)]))
-        children += [start(n, [*conn, *clock, "--scenario", args.scenario]) for n in ("slave", "master")]
+            sup.start("netem", [*conn, "--delay", str(delay)])
+        for name in ("slave", "master"):
+            sup.start(name, [*conn, *clock, "--scenario", args.scenario])
         if args.record:
             # The recorder is one more participant on the bus, the same program a remote host would run.
             # Started before the sites are up (the lockstep proxy waits for it): it may wait as long as
             # the demo waits for them (wait_ready, then the first tracking state) before it gives up.
-            children.append(start("record", [*conn, "-m", "client", "--out", args.record, "--scenario",
-                                             args.scenario, "--wait", repr(READY_S + 60.0)]))
+            sup.start("record", [*conn, "-m", "client", "--out", args.record, "--scenario",
+                                 args.scenario, "--wait", repr(READY_S + 60.0)])
         if web:
-            children.append(start("web", [*conn, "--scenario", args.scenario, "--port", str(args.web_port)],
-                                  threading.Event()))
+            sup.start("web", [*conn, "--scenario", args.scenario, "--port", str(args.web_port)], threading.Event())
         session = _open(endpoint, stop)
         if session is None and not stop.is_set():
             say("demo", f"cannot connect to the router on {endpoint}")
         runner = run_lockstep if args.lockstep else run
-        rc = runner(args, scenario, session, children, stop) if session is not None else None if stop.is_set() else 1
+        rc = runner(args, scenario, session, sup, stop) if session is not None else None if stop.is_set() else 1
     finally:
         t_stop = time.monotonic()
         if session is not None:
             session.close()  # before the router goes: closing against a live router is immediate
-        stop_all(children)
+        sup.stop_all()
     say("demo", f"stopped{' on ' + reason[0] if reason else ''} in {time.monotonic() - t_stop:.2f} s")
     return rc or 0
 
 
-def run(args: argparse.Namespace, scenario: Scenario, session: zenoh.Session, children: list[Child],
+def run(args: argparse.Namespace, scenario: Scenario, session: zenoh.Session, sup: Supervisor,
         stop: threading.Event) -> int | None:
     """Wait for the services, then run until ``stop``, the duration, or a child's death.
 
@@ -311,16 +241,17 @@ def run(args: argparse.Namespace, scenario: Scenario, session: zenoh.Session, ch
     for the summary the slave's stream of the last :data:`SUMMARY_WINDOW_S` seconds, drained ten
     times a second from a queue.
 
-    Returns 0 (duration done), 1 (a child died, or the services did not come up), None (stopped).
+    Returns 0 (duration done), 1 (the supervisor gave up on a service, or the services did not
+    come up), None (stopped).
     """
     delay = scenario.channel.delay
     keys, stats = Keys(), live.StatsRecorder()
     newest = session.declare_subscriber(keys.slave_state, zenoh.handlers.RingChannel(1))
     subs = [newest, session.declare_subscriber(keys.all_stats, stats)]
-    missing = wait_ready(session, keys, {"netem", "slave", "master"}, children, stop)
+    missing = wait_ready(session, keys, {"netem", "slave", "master"}, sup.poll, stop)
     # Up means tracking: the slave has left its start-up hold on the master's first messages.
     end = time.monotonic() + 30
-    while not missing and not stop.is_set() and time.monotonic() < end and not dead(children):
+    while not missing and not stop.is_set() and time.monotonic() < end and not sup.poll():
         sample = newest.try_recv()
         last = live.slave_series([(time.time(), sample.payload.to_bytes())]) if sample is not None else {}
         if "hold" in last and not last["hold"][-1]:
@@ -329,7 +260,10 @@ def run(args: argparse.Namespace, scenario: Scenario, session: zenoh.Session, ch
     newest.undeclare()
     subs.remove(newest)
     t0 = time.time()
-    if missing and not stop.is_set() and not dead(children):
+    if why := sup.poll():
+        say("demo", why)
+        return 1
+    if missing and not stop.is_set():
         say("demo", f"not up after 90 s: {', '.join(sorted(missing))}")
         return 1
     if not missing:
@@ -337,8 +271,8 @@ def run(args: argparse.Namespace, scenario: Scenario, session: zenoh.Session, ch
     window: zenoh.Subscriber | None = None
     kept: list[tuple[float, bytes]] = []
     while not stop.wait(0.1):
-        if c := dead(children):
-            say("demo", f"{c.name} exited unexpectedly (status {c.proc.returncode}): stopping all")
+        if why := sup.poll():
+            say("demo", why)
             return 1
         if not args.duration:
             continue
@@ -361,12 +295,13 @@ def run(args: argparse.Namespace, scenario: Scenario, session: zenoh.Session, ch
     return None
 
 
-def run_lockstep(args: argparse.Namespace, scenario: Scenario, session: zenoh.Session, children: list[Child],
+def run_lockstep(args: argparse.Namespace, scenario: Scenario, session: zenoh.Session, sup: Supervisor,
                  stop: threading.Event) -> int | None:
     """Wait for the services, then until the proxy has stepped ``--duration`` (or ``stop``, or a
     child's death); then the experiment's summary of the run, from the messages the sites published.
 
-    Returns 0 (duration done), 1 (a child died, or the services did not come up), None (stopped).
+    Returns 0 (duration done), 1 (the supervisor gave up on a service, or the services did not
+    come up), None (stopped).
     """
     keys, stats = Keys(), live.StatsRecorder()
     streams = {"master": SeqStream(), "slave": SeqStream(), "truth": SeqStream()}
@@ -377,8 +312,11 @@ def run_lockstep(args: argparse.Namespace, scenario: Scenario, session: zenoh.Se
             session.declare_subscriber(keys.stats("record"), stats)]
     # After the subscribers: the proxy waits for this token, so the summary misses no step.
     token = session.liveliness().declare_token(keys.alive("demo"))
-    missing = wait_ready(session, keys, {"netem", "slave", "master"}, children, stop)
-    if missing and not stop.is_set() and not dead(children):
+    missing = wait_ready(session, keys, {"netem", "slave", "master"}, sup.poll, stop)
+    if why := sup.poll():
+        say("demo", why)
+        return 1
+    if missing and not stop.is_set():
         say("demo", f"not up after 90 s: {', '.join(sorted(missing))}")
         return 1
     steps = int(round(scenario.duration / scenario.dt)) if args.duration else None
@@ -386,8 +324,8 @@ def run_lockstep(args: argparse.Namespace, scenario: Scenario, session: zenoh.Se
                                                      if steps else ", Ctrl-C stops"))
     t0, shown, done_at = time.monotonic(), 0.0, 0.0
     while not stop.wait(0.05):
-        if c := dead(children):
-            say("demo", f"{c.name} exited unexpectedly (status {c.proc.returncode}): stopping all")
+        if why := sup.poll():
+            say("demo", why)
             return 1
         done = min(len(s) for s in streams.values())
         proxy = stats.get("netem")[-1].get("clock", {}) if stats.get("netem") else {}
@@ -415,6 +353,11 @@ def run_lockstep(args: argparse.Namespace, scenario: Scenario, session: zenoh.Se
             m = run_metrics(scenario, lockstep_series(*kept, dt=scenario.dt),
                             scenario.duration / wall)
             say("demo", summary_line(scenario.name, m))
+            if sup.total_restarts:
+                # A restarted site starts from the scenario's initial state: not the experiment's run.
+                say("demo", f"{sup.total_restarts} restart(s) during the run "
+                            f"({', '.join(f'{k} {v}' for k, v in sup.restarts.items())}): this summary is "
+                            f"not the experiment's")
             say("demo", f"{steps} steps in {wall:.1f} s of wall time, {wall / steps * 1e3:.2f} ms a step")
             if args.summary_json:
                 with open(args.summary_json, "w") as f:
