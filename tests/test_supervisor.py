@@ -17,38 +17,39 @@ from pathlib import Path
 
 import zenoh
 
-from teleop_lab.shared.cli.supervisor import GIVE_UP_AFTER, RestartPolicy, next_record_path
+from teleop_lab.shared.cli.supervisor import MAX_RESTARTS, RestartPolicy, next_record_path
 from teleop_lab.shared.codec import slave_state_decoder
 from teleop_lab.shared.record.mcap_reader import read_record
 from teleop_lab.shared.transport.keys import Keys
+from teleop_lab.shared.transport.lockstep import SeqStream
 from tests.harness.net import free_port, wait_for, zconf
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_restart_policy_backs_off_and_gives_up_on_the_fifth_crash_in_a_minute() -> None:
+def test_restart_policy_backs_off_and_gives_up_at_the_sixth_crash_in_a_minute() -> None:
     p = RestartPolicy()
-    assert [p.crashed(t) for t in (0.0, 1.0, 2.0, 3.0)] == [0.5, 1.0, 2.0, 4.0]
-    assert p.crashed(59.9) is None, "the 5th crash within 60 s gives up"
+    assert [p.crashed(t) for t in (0.0, 1.0, 2.0, 3.0, 4.0)] == [0.5, 1.0, 2.0, 4.0, 8.0]
+    assert p.crashed(59.9) is None, "the 6th crash within 60 s gives up"
     # Crashes that a minute separates never add up: the window forgets the old ones.
     q = RestartPolicy()
     assert [q.crashed(61.0 * k) for k in range(10)] == [0.5] * 10
     # The backoff stops doubling at its cap.
-    r = RestartPolicy(give_up_after=100)
+    r = RestartPolicy(max_restarts=100)
     assert max(r.crashed(0.1 * k) for k in range(20)) == 8.0
-    assert GIVE_UP_AFTER == 5
+    assert MAX_RESTARTS == 5
     assert [next_record_path("out/run.mcap", n) for n in range(3)] == ["out/run.mcap", "out/run.1.mcap",
                                                                        "out/run.2.mcap"]
 
 
 class Demo:
-    """``teleop demo --headless`` on a free router port, its output collected line by line."""
+    """``teleop demo`` (``--headless`` unless ``web``) on a free router port, its output collected line by line."""
 
-    def __init__(self, *flags: str) -> None:
+    def __init__(self, *flags: str, web: bool = False) -> None:
         self.port = free_port()
-        self.proc = subprocess.Popen([sys.executable, "-m", "teleop_lab.shared.cli", "demo", "--headless",
-                                      "--router-port", str(self.port), *flags], cwd=ROOT, stdout=subprocess.PIPE,
-                                     stderr=subprocess.STDOUT, text=True)
+        argv = [sys.executable, "-m", "teleop_lab.shared.cli", "demo", *([] if web else ["--headless"]),
+                "--router-port", str(self.port), *flags]
+        self.proc = subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         self.lines: list[str] = []
         self.reader = threading.Thread(target=lambda: self.lines.extend(self.proc.stdout), daemon=True)  # type: ignore[arg-type]
         self.reader.start()
@@ -79,12 +80,12 @@ class Demo:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
         self.reader.join(5)
+        print("".join(line for line in self.lines if " step " not in line))  # shown when a test fails
 
 
-def test_demo_restarts_crashed_services_the_slave_holds_and_resumes_and_five_crashes_end_it(
-        tmp_path: Path) -> None:
-    record = tmp_path / "run.mcap"
-    demo = Demo("--record", str(record))
+def test_demo_restarts_the_proxy_the_slave_holds_and_resumes_and_the_sixth_crash_ends_it() -> None:
+    """Real time: what holds on any host (the slave held, then tracked; the messages the demo printed)."""
+    demo = Demo()
     keys, decode = Keys(), slave_state_decoder(2).decode
     session: zenoh.Session | None = None
     try:
@@ -94,14 +95,8 @@ def test_demo_restarts_crashed_services_the_slave_holds_and_resumes_and_five_cra
         sub = session.declare_subscriber(keys.slave_state, lambda s: states.append(decode(s.payload.to_bytes())))
         assert wait_for(lambda: len(states) > 200 and not states[-1].hold, 60.0), "the slave is not tracking"
 
-        # The recorder: restarted on a new file, the first one kept.
-        mark = len(demo.lines)
-        os.kill(demo.pid("record"), signal.SIGKILL)
-        demo.wait(r"restarted record \(pid \d+, restart 1\), writing .*run\.1\.mcap", 60.0, mark)
-
         # The proxy: while it is down the slave hears no master and holds; then it resumes by itself.
-        mark, echo_before = len(demo.lines), states[-1].echo_seq
-        n_before = len(states)
+        mark, echo_before, n_before = len(demo.lines), states[-1].echo_seq, len(states)
         os.kill(demo.pid("netem"), signal.SIGKILL)
         demo.wait(r"netem exited unexpectedly \(status -9\): restarting it in 0\.5 s", 60.0, mark)
         demo.wait(r"restarted netem \(pid \d+, restart 1\)", 60.0, mark)
@@ -111,14 +106,14 @@ def test_demo_restarts_crashed_services_the_slave_holds_and_resumes_and_five_cra
             "the slave did not resume tracking after netem came back"
         assert demo.proc.poll() is None
 
-        # The master, killed as soon as it is started, five times: the demo gives up, exit status 1.
-        for n in range(1, GIVE_UP_AFTER + 1):
+        # The master, killed as soon as it is started, six times: five restarts, then the demo gives up.
+        for n in range(1, MAX_RESTARTS + 2):
             mark = len(demo.lines)
-            pid = demo.pid("master")
-            os.kill(pid, signal.SIGKILL)
-            if n < GIVE_UP_AFTER:
+            os.kill(demo.pid("master"), signal.SIGKILL)
+            if n <= MAX_RESTARTS:
                 demo.wait(rf"restarted master \(pid \d+, restart {n}\)", 60.0, mark)
-        demo.wait(r"master exited \(status -9\), its 5th crash within 60 s: giving up, stopping all", 60.0, mark)
+        demo.wait(r"master exited \(status -9\), its crash 6 within 60 s \(restarted 5 times\): giving up, "
+                  r"stopping all", 60.0, mark)
         assert demo.proc.wait(60) == 1
         assert wait_for(lambda: not left_on(demo.port), 10.0), f"left running: {left_on(demo.port)}"
         sub.undeclare()
@@ -128,12 +123,73 @@ def test_demo_restarts_crashed_services_the_slave_holds_and_resumes_and_five_cra
         demo.close()
     backoffs = [float(m.group(1)) for line in demo.lines if (m := re.search(r"master exited unexpectedly .* "
                                                                            r"restarting it in ([\d.]+) s", line))]
-    assert backoffs == [0.5, 1.0, 2.0, 4.0]
-    # Both records are readable and hold the run; the second began after the restart.
-    first, second = read_record(record), read_record(tmp_path / "run.1.mcap")
-    m1, m2 = first.structs("/master/state"), second.structs("/master/state")
-    assert m1 and m2, f"master states recorded: {len(m1)} before the recorder's crash, {len(m2)} after"
-    assert m1[-1].seq < m2[0].seq
+    assert backoffs == [0.5, 1.0, 2.0, 4.0, 8.0]
+
+
+#: The lockstep run: 15 s simulated; the test needs about a third of it (six kills, each waited out).
+LOCKSTEP_S = 15.0
+#: What each service logs once it is up.
+UP = {"web": r"\[web\] .*https?://", "record": r"\[record\] INFO recording", "router": r"\[router\] .*listening",
+      "master": r"\[master\] INFO master running", "slave": r"\[slave\] INFO slave running",
+      "netem": r"\[netem\] .*ready"}
+
+
+def test_demo_lockstep_restarts_each_service_and_finishes_the_run(tmp_path: Path) -> None:
+    """Lockstep, with the web UI and a recorder: each of the six services killed once, in turn.
+
+    Each is restarted; the run goes on (the router, the web UI and the recorder are not part of
+    the clock) or pauses and resumes (the sites, the proxy); after the proxy's restart the slave
+    holds by its watchdog rule and then tracks the master's new messages; the demo reaches the
+    end of the run, prints its summary with the restarts and exits 0; both records are readable.
+    """
+    record = tmp_path / "run.mcap"
+    demo = Demo("--lockstep", "--duration", repr(LOCKSTEP_S), "--record", str(record), "--web-port", "0",
+                web=True)
+    keys = Keys()
+    session: zenoh.Session | None = None
+    try:
+        demo.wait(r"\[demo\] all services up, lockstep clock", 240.0)
+        # A peer, as the demo is: direct links to the sites keep this session hearing them while the
+        # router is down (what it misses while its links come up only delays what it waits for).
+        session = zenoh.open(zconf("-m", "peer", "-e", f"tcp/127.0.0.1:{demo.port}"))
+        slave = SeqStream()
+        sub = session.declare_subscriber(keys.slave_state, slave)
+        decode = slave_state_decoder(2).decode
+
+        def newest() -> int:
+            return max(slave.by_seq, default=-1)
+
+        assert wait_for(lambda: newest() > 500, 120.0), "the run is not stepping"
+        for victim in ("web", "record", "router", "master", "slave", "netem"):
+            mark, k = len(demo.lines), newest()
+            os.kill(demo.pid(victim), signal.SIGKILL)
+            back = demo.wait(rf"restarted {victim} \(pid \d+, restart 1\)", 60.0, mark)
+            demo.wait(UP[victim], 120.0, back)  # up again before the next kill (a recorder starting while
+            # the router is down exits: restarted again, rightly, but no longer the one this test counts)
+            # The run goes on (or resumes): 500 more steps, the last of them tracking (no hold).
+            assert wait_for(lambda k=k: newest() > k + 500 and not decode(slave.by_seq[newest()]).hold, 120.0), \
+                f"the run did not go on after {victim}'s restart (step {newest()}, killed at {k})\n" + \
+                "".join(demo.lines[-30:])
+            if victim == "netem":
+                # Its delay lines were lost with it: the slave held, then took the new messages.
+                after = [decode(slave.by_seq[j]) for j in sorted(slave.by_seq) if j > k]
+                assert any(x.hold for x in after), "the slave did not hold after the proxy's restart"
+            assert demo.proc.poll() is None, f"the demo stopped after {victim}'s crash"
+        assert demo.proc.wait(300) == 0, "".join(demo.lines[-30:])
+        sub.undeclare()
+    finally:
+        if session is not None:
+            session.close()
+        demo.close()
+    restarts = demo.said(r"restarts during the run: (.*); (.*)")
+    assert restarts, "".join(demo.lines[-20:])
+    assert set(restarts.group(1).split(", ")) == {f"{v} 1" for v in ("web", "record", "router", "master",
+                                                                       "slave", "netem")}
+    assert "not the experiment's" in restarts.group(2)
+    assert demo.said(rf"{int(LOCKSTEP_S * 1000)} steps in [\d.]+ s of wall time")
+    # The first record was cut by the kill, the second was closed at the end: both readable.
+    m1, m2 = read_record(record).structs("/master/state"), read_record(tmp_path / "run.1.mcap").structs("/master/state")
+    assert m1 and m2 and m1[-1].seq < m2[0].seq
 
 
 def test_demo_no_restart_stops_all_on_the_first_death() -> None:
@@ -152,7 +208,8 @@ def test_demo_no_restart_stops_all_on_the_first_death() -> None:
 def test_no_restart_is_in_the_help() -> None:
     out = subprocess.run([sys.executable, "-m", "teleop_lab.shared.cli", "demo", "--help"], cwd=ROOT,
                          capture_output=True, text=True, timeout=60)
-    assert "--no-restart" in out.stdout and "5 crashes" in out.stdout
+    text = " ".join(out.stdout.split())  # argparse wraps the help
+    assert "--no-restart" in text and "up to 5 times within 60 s; its 6th crash stops all" in text
 
 
 def left_on(port: int) -> list[int]:

@@ -3,8 +3,8 @@
 Each program runs as ``python -m teleop_lab.shared.cli <command>`` in its own process group, connected to the
 router on ``tcp/127.0.0.1:<port>``; their output is forwarded line by line as ``[master] ...``.
 Ctrl-C or SIGTERM stops them all (SIGTERM, then SIGKILL after a grace period, within 2 s). A child
-that dies is started again (shared.cli.supervisor: backoff, and exit status 1 after 5 crashes of one
-service within 60 s; ``--no-restart``: the first death stops all, exit status 1). With ``--duration``
+that dies is started again (shared.cli.supervisor: backoff, up to 5 times within 60 s; the 6th crash
+of one service stops all, exit status 1; ``--no-restart``: the first death does).  With ``--duration``
 the demo stops after that many seconds and prints a summary measured from the streams
 (shared.transport.live_metrics).
 """
@@ -128,8 +128,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                     help="run on the lockstep clock: the proxy steps the sites, the run computes what "
                          "teleop experiment computes, at whatever speed the host allows")
     ap.add_argument("--no-restart", action="store_true",
-                    help="stop all when a service dies (default: restart it, and give up after 5 crashes "
-                         "of one service within 60 s)")
+                    help="stop all when a service dies (default: restart it, up to 5 times within 60 s; "
+                         "its 6th crash stops all)")
     return ap.parse_args(argv)
 
 
@@ -218,7 +218,10 @@ def main(argv: list[str] | None = None) -> int:
                                  args.scenario, "--wait", repr(READY_S + 60.0)])
         if web:
             sup.start("web", [*conn, "--scenario", args.scenario, "--port", str(args.web_port)], threading.Event())
-        session = _open(endpoint, stop)
+        # Lockstep: a peer, so that what the sites publish reaches the demo over direct links that
+        # outlive a router's crash (a client hears nothing while its router is down, and a lockstep
+        # summary needs every step); run_lockstep lets the proxy step only once those links are up.
+        session = _open(endpoint, stop, "peer" if args.lockstep else "client")
         if session is None and not stop.is_set():
             say("demo", f"cannot connect to the router on {endpoint}")
         runner = run_lockstep if args.lockstep else run
@@ -310,8 +313,6 @@ def run_lockstep(args: argparse.Namespace, scenario: Scenario, session: zenoh.Se
             session.declare_subscriber(keys.slave_truth, streams["truth"]),
             session.declare_subscriber(keys.stats("netem"), stats),
             session.declare_subscriber(keys.stats("record"), stats)]
-    # After the subscribers: the proxy waits for this token, so the summary misses no step.
-    token = session.liveliness().declare_token(keys.alive("demo"))
     missing = wait_ready(session, keys, {"netem", "slave", "master"}, sup.poll, stop)
     if why := sup.poll():
         say("demo", why)
@@ -319,6 +320,19 @@ def run_lockstep(args: argparse.Namespace, scenario: Scenario, session: zenoh.Se
     if missing and not stop.is_set():
         say("demo", f"not up after 90 s: {', '.join(sorted(missing))}")
         return 1
+    # Direct links to every peer service before the first step: a link that came up mid-run could
+    # miss a sample in flight. The proxy waits for this token, after the subscribers: no step is missed.
+    peers = 3 + (not args.headless)  # netem, slave, master (and web); the recorder is a client
+    end = time.monotonic() + READY_S
+    while len(list(session.info.peers_zid())) < peers and time.monotonic() < end and not stop.wait(0.05):
+        if why := sup.poll():
+            say("demo", why)
+            return 1
+    if len(list(session.info.peers_zid())) < peers and not stop.is_set():
+        say("demo", f"linked to {len(list(session.info.peers_zid()))} of the {peers} peer services after "
+                    f"{READY_S:g} s: not starting the clock")
+        return 1
+    token = session.liveliness().declare_token(keys.alive("demo"))
     steps = int(round(scenario.duration / scenario.dt)) if args.duration else None
     say("demo", "all services up, lockstep clock" + (f", running {steps} steps ({args.duration:g} s simulated)"
                                                      if steps else ", Ctrl-C stops"))
@@ -340,8 +354,11 @@ def run_lockstep(args: argparse.Namespace, scenario: Scenario, session: zenoh.Se
             say("demo", f"step {done}" + (f" of {steps}" if steps else ""))
         if steps is not None and done >= steps:
             wall = time.monotonic() - t0
-            if args.record:
+            if args.record and not sup.restarts.get("record"):
                 wait_recorded(stats, steps, stop)
+            elif args.record:
+                say("demo", f"the recorder was restarted {sup.restarts['record']} time(s): each file holds "
+                            f"the steps from its start (the first {args.record})")
             token.undeclare()
             for sub in subs:
                 sub.undeclare()
@@ -354,10 +371,13 @@ def run_lockstep(args: argparse.Namespace, scenario: Scenario, session: zenoh.Se
                             scenario.duration / wall)
             say("demo", summary_line(scenario.name, m))
             if sup.total_restarts:
-                # A restarted site starts from the scenario's initial state: not the experiment's run.
-                say("demo", f"{sup.total_restarts} restart(s) during the run "
-                            f"({', '.join(f'{k} {v}' for k, v in sup.restarts.items())}): this summary is "
-                            f"not the experiment's")
+                # A restarted site starts from the scenario's initial state, a restarted proxy with empty
+                # delay lines: the run is no longer the experiment's. The router, the web UI and the
+                # recorder are not part of the clock: every step was computed as the experiment does.
+                changed = sorted(set(sup.restarts) & {"master", "slave", "netem"})
+                say("demo", f"restarts during the run: {', '.join(f'{k} {v}' for k, v in sup.restarts.items())}; "
+                            + (f"{', '.join(changed)} restarted: this summary is not the experiment's" if changed
+                               else "the sites and the proxy ran through: this summary is the experiment's"))
             say("demo", f"{steps} steps in {wall:.1f} s of wall time, {wall / steps * 1e3:.2f} ms a step")
             if args.summary_json:
                 with open(args.summary_json, "w") as f:
@@ -385,12 +405,14 @@ def lockstep_series(master: list[bytes], slave: list[bytes], truth: list[bytes],
     return rec.arrays()
 
 
-def _open(endpoint: str, stop: threading.Event) -> zenoh.Session | None:
-    """Open the demo's own session, retrying while the router starts (it may take seconds to import)."""
+def _open(endpoint: str, stop: threading.Event, mode: str) -> zenoh.Session | None:
+    """Open the demo's own session, retrying while the router starts (it may take seconds to import).
+
+    On the real-time clock a client: what the demo receives comes through the router, never over a
+    direct peer link that comes up mid-run (a sample in flight then can miss it).
+    """
     conf = zenoh.Config()
-    # A client: what the demo receives comes through the router, never over a direct peer link that
-    # comes up mid-run (a sample in flight then can miss it, and a lockstep summary needs every step).
-    for key, value in (("mode", '"client"'), ("connect/endpoints", json.dumps([endpoint])),
+    for key, value in (("mode", json.dumps(mode)), ("connect/endpoints", json.dumps([endpoint])),
                        ("scouting/multicast/enabled", "false")):
         conf.insert_json5(key, value)
     end = time.monotonic() + 60

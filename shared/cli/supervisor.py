@@ -2,8 +2,8 @@
 
 The demo supervises its services as the compose stack's ``restart: unless-stopped`` does its
 containers: a service that exits while the demo runs is started again after a backoff (0.5 s,
-doubling to 8 s with each crash in the last minute), and the demo gives up only when one service
-has crashed :data:`GIVE_UP_AFTER` times within :data:`WINDOW_S` seconds. While a service is down,
+doubling to 8 s with each crash in the last minute), :data:`MAX_RESTARTS` times within
+:data:`WINDOW_S` seconds; the next crash of that service ends the demo. While a service is down,
 the others go on by their own rules: the slave, hearing no master, holds by its watchdog (and on
 the lockstep clock nobody steps); when the service is back they resume by themselves.
 
@@ -30,8 +30,8 @@ from pathlib import Path
 # interpreter's teardown (0.3-1 s on a loaded 2-core machine, module GC), harmless to cut short. 1 s
 # leaves room in the 2 s budget for the kill, the reaping and the demo's own exit.
 GRACE_S = 1.0
-#: A service that crashed this many times within :data:`WINDOW_S` is not started again.
-GIVE_UP_AFTER = 5
+#: A service is restarted at most this many times within :data:`WINDOW_S`; its next crash ends the demo.
+MAX_RESTARTS = 5
 WINDOW_S = 60.0
 #: The wait before a restart: FIRST_BACKOFF_S after the first crash in the window, doubling, at most MAX_BACKOFF_S.
 FIRST_BACKOFF_S = 0.5
@@ -121,7 +121,7 @@ class RestartPolicy:
     A pure rule over the crash times of one service: no process, no clock of its own.
     """
 
-    give_up_after: int = GIVE_UP_AFTER
+    max_restarts: int = MAX_RESTARTS
     window_s: float = WINDOW_S
     first_backoff_s: float = FIRST_BACKOFF_S
     max_backoff_s: float = MAX_BACKOFF_S
@@ -133,7 +133,7 @@ class RestartPolicy:
         while self.crashes and self.crashes[0] <= t - self.window_s:
             self.crashes.popleft()
         n = len(self.crashes)
-        if n >= self.give_up_after:
+        if n > self.max_restarts:
             return None
         return min(self.first_backoff_s * 2.0 ** (n - 1), self.max_backoff_s)
 
@@ -185,13 +185,13 @@ class Supervisor:
             backoff = self.policies.setdefault(c.name, RestartPolicy()).crashed(now)
             if backoff is None:
                 p = self.policies[c.name]
-                self.failure = (f"{c.name} exited (status {status}), its {p.give_up_after}th crash within "
-                                f"{p.window_s:g} s: giving up, stopping all")
+                self.failure = (f"{c.name} exited (status {status}), its crash {p.max_restarts + 1} within "
+                                f"{p.window_s:g} s (restarted {p.max_restarts} times): giving up, stopping all")
                 return self.failure
             self.due[c.name] = now + backoff
             n = len(self.policies[c.name].crashes)
             say("demo", f"{c.name} exited unexpectedly (status {status}): restarting it in {backoff:g} s "
-                        f"(crash {n} of {GIVE_UP_AFTER - 1} allowed within {WINDOW_S:g} s)")
+                        f"(crash {n} within {WINDOW_S:g} s; the demo gives up at crash {MAX_RESTARTS + 1})")
         for name, t in list(self.due.items()):
             if now >= t:
                 del self.due[name]
