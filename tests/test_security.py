@@ -1,7 +1,8 @@
-"""Who may command the slave: Zenoh user/password authentication and access control, as shipped in
-deploy/zenoh/ (router.json5, one client file per service, credentials.txt).
+"""Who may command the slave: Zenoh user/password authentication and access control, as
+``teleop secure init`` makes them from the templates in deploy/zenoh/ (router.json5, one client file
+per service, credentials.txt with fresh passwords; the test makes its own).
 
-A router started with ``deploy/zenoh/router.json5`` on loopback; test sessions log in as each role
+A router started with the generated ``router.json5`` on loopback; test sessions log in as each role
 and publish on keys they may and may not write; a read-only ``monitor`` session says what got
 through. Then the real services run under it, and a session with valid credentials of another role
 tries to take over the slave with a message that would lock the real master out: it never arrives.
@@ -10,6 +11,8 @@ tries to take over the slave with a message that would lock the real master out:
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -23,7 +26,6 @@ from tests.harness.net import wait_for
 from tests.harness.procs import ROOT
 from tests.harness.stack import SCENARIO, K, Stack
 
-DEPLOY = ROOT / "deploy" / "zenoh"
 ROLES = ("master", "slave", "netem", "web", "monitor")
 
 # (who, key, allowed): every write key of the system, by its owner and by somebody else.
@@ -39,10 +41,20 @@ MATRIX = [
 ]
 
 
-def client_conf(who: str, endpoint: str, credentials: tuple[str, str] | None = None) -> zenoh.Config:
-    """The shipped client file of ``who``, pointed at ``endpoint``; ``credentials`` replace its login
+@pytest.fixture(scope="module")
+def deploy(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A deployment made by the real command, as a user makes one."""
+    where = tmp_path_factory.mktemp("deploy") / "zenoh"
+    out = subprocess.run([sys.executable, "-m", "teleop_lab.shared.cli", "secure", "init", str(where)],
+                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    return where
+
+
+def client_conf(deploy: Path, who: str, endpoint: str, credentials: tuple[str, str] | None = None) -> zenoh.Config:
+    """The generated client file of ``who``, pointed at ``endpoint``; ``credentials`` replace its login
     (``("", "")``: none at all)."""
-    conf = zenoh.Config.from_file(str(DEPLOY / f"{who}.json5"))
+    conf = zenoh.Config.from_file(str(deploy / f"{who}.json5"))
     conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
     conf.insert_json5("connect/timeout_ms", "3000")
     if credentials == ("", ""):
@@ -64,15 +76,15 @@ def open_retry(conf: zenoh.Config, timeout: float = 60.0) -> zenoh.Session:
 
 
 class SecuredStack(Stack):
-    """The router of deploy/zenoh/router.json5, and the services as its clients (real time)."""
+    """The generated router.json5's router, and the services as its clients (real time)."""
 
-    def __init__(self, tmp: Path) -> None:
+    def __init__(self, tmp: Path, deploy: Path) -> None:
         super().__init__(tmp, clock="realtime")
+        self.deploy = deploy
 
     def boot_router(self) -> SecuredStack:
-        # cwd is the repository (Stack.start): the router file names its dictionary relative to it.
-        self.start("router", "-c", str(DEPLOY / "router.json5"), "--listen", self.endpoint)
-        self.session = open_retry(client_conf("monitor", self.endpoint))
+        self.start("router", "-c", str(self.deploy / "router.json5"), "--listen", self.endpoint)
+        self.session = open_retry(client_conf(self.deploy, "monitor", self.endpoint))
         return self
 
     def boot_services(self) -> SecuredStack:
@@ -84,17 +96,17 @@ class SecuredStack(Stack):
                       self.session.declare_subscriber(K.slave_truth, self.truth_stream),
                       self.session.declare_subscriber(K.all_stats, self.stats)]
         ep = ["-e", self.endpoint]
-        self.start("netem", "-c", str(DEPLOY / "netem.json5"), *ep, "--delay", "0.25")
+        self.start("netem", "-c", str(self.deploy / "netem.json5"), *ep, "--delay", "0.25")
         for name in ("slave", "master"):
-            self.start(name, "-c", str(DEPLOY / f"{name}.json5"), "-m", "client", *ep, "--scenario", SCENARIO)
+            self.start(name, "-c", str(self.deploy / f"{name}.json5"), "-m", "client", *ep, "--scenario", SCENARIO)
         self.wait_alive({"netem", "slave", "master"})
         assert self.wait_tracking(60), "the slave never tracked under access control"
         return self
 
 
 @pytest.fixture
-def secured(tmp_path: Path) -> Iterator[SecuredStack]:
-    s = SecuredStack(tmp_path)
+def secured(tmp_path: Path, deploy: Path) -> Iterator[SecuredStack]:
+    s = SecuredStack(tmp_path, deploy)
     try:
         yield s.boot_router()
     finally:
@@ -104,7 +116,7 @@ def secured(tmp_path: Path) -> Iterator[SecuredStack]:
 def test_each_role_writes_only_its_keys(secured: SecuredStack) -> None:
     got: list[tuple[str, bytes]] = []
     sub = secured.session.declare_subscriber("teleop/**", lambda x: got.append((str(x.key_expr), x.payload.to_bytes())))
-    sessions = {who: open_retry(client_conf(who, secured.endpoint)) for who in ROLES}
+    sessions = {who: open_retry(client_conf(secured.deploy, who, secured.endpoint)) for who in ROLES}
     try:
         time.sleep(1.0)  # the monitor's subscription reaches the router before the puts
         for who, key, _ in MATRIX:
@@ -130,7 +142,7 @@ def test_bad_credentials_cannot_connect(secured: SecuredStack, credentials: tupl
     got: list[bytes] = []
     sub = secured.session.declare_subscriber(K.master_state, lambda x: got.append(x.payload.to_bytes()))
     with pytest.raises(zenoh.ZError):
-        rogue = zenoh.open(client_conf("master", secured.endpoint, credentials))
+        rogue = zenoh.open(client_conf(secured.deploy, "master", secured.endpoint, credentials))
         try:  # if it ever opens, what it sends must still not arrive (and the test fails above)
             rogue.put(K.master_state, b"rogue")
             time.sleep(0.5)
@@ -142,7 +154,7 @@ def test_bad_credentials_cannot_connect(secured: SecuredStack, credentials: tupl
 
 
 def test_services_run_and_a_rogue_cannot_take_the_slave(secured: SecuredStack) -> None:
-    """The real services under the shipped configs; then the operator's login (valid, wrong role)
+    """The real services under the generated configs; then the operator's login (valid, wrong role)
     floods ``link/master/state`` with a valid message whose seq is far in the future: taken, it
     would lock the real master out for good (tests/test_faults.py::test_slave_recovers_from_future_seq)
     and drive the slave to q = 2 rad."""
@@ -152,7 +164,7 @@ def test_services_run_and_a_rogue_cannot_take_the_slave(secured: SecuredStack) -
     z = [0.0, 0.0]
     evil = encode(MasterState(seq=10**15, t_send=time.time(), q=[2.0, 2.0], dq=z, ddq=z, tau_h=z, tau_f=z,
                               f_h=z, f_e_echo=z))
-    with open_retry(client_conf("web", s.endpoint)) as rogue:
+    with open_retry(client_conf(s.deploy, "web", s.endpoint)) as rogue:
         t0 = time.time()
         for _ in range(200):
             rogue.put(K.link_master_state, evil)

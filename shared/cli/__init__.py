@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "record": ("teleop_lab.shared.cli.records:record_main", "record a distributed run's Zenoh streams into MCAP"),
     "replay": ("teleop_lab.shared.cli.records:replay_main", "play an MCAP record into the web UI (slider, play/pause)"),
     "report": ("teleop_lab.shared.cli.records:report_main", "metrics.json and figures from an MCAP record"),
+    "secure": ("teleop_lab.shared.cli.secure", "make a secured deployment's passwords and Zenoh files (init DIR)"),
 }
 
 

@@ -22,6 +22,7 @@ import threading
 import zenoh
 
 from teleop_lab.shared.transport.keys import Keys
+from teleop_lab.shared.transport.secure import refuse_template
 
 
 def add_zenoh_arguments(
@@ -96,8 +97,10 @@ def _config_source(args: argparse.Namespace) -> str:
 
 def _config_from_args(args: argparse.Namespace) -> zenoh.Config:
     if args.config:
+        refuse_template(args.config, f"--config {args.config}")
         conf = zenoh.Config.from_file(args.config)
     elif os.environ.get("ZENOH_CONFIG"):
+        refuse_template(os.environ["ZENOH_CONFIG"], f"ZENOH_CONFIG={os.environ['ZENOH_CONFIG']}")
         conf = zenoh.Config.from_env()
     else:
         conf = zenoh.Config()
