@@ -13,8 +13,6 @@ one with a certificate of the right CA (the positive control) receives the strea
 
 from __future__ import annotations
 
-import json
-import subprocess
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -27,37 +25,12 @@ from teleop_lab.shared.messages import SlaveState
 from teleop_lab.shared.transport import live_metrics as live
 from tests.harness.net import free_port
 from tests.harness.procs import ROOT
-from tests.harness.router import open_session, peer_config
+from tests.harness.router import open_session
 from tests.harness.stack import SCENARIO, K, Stack
+from tests.harness.tls import make_certs, tls_client, tls_flags
 
 DEPLOY = ROOT / "deploy" / "zenoh"
 DELAY = 0.25
-
-
-def make_certs(folder: Path, *names: str) -> Path:
-    subprocess.run(["bash", str(ROOT / "scripts" / "make-test-certs.sh"), str(folder), *names], check=True,
-                   capture_output=True)
-    return folder
-
-
-def tls_flags(certs: Path, name: str, side: str) -> list[str]:
-    """``--cfg`` flags pointing the shipped file's certificate paths at ``certs`` (the file's other
-    settings, enable_mtls and verify_name_on_connect among them, are what runs)."""
-    files = {"root_ca_certificate": certs / "ca.pem", f"{side}_certificate": certs / f"{name}.pem",
-             f"{side}_private_key": certs / f"{name}-key.pem"}
-    return [a for k, v in files.items() for a in ("--cfg", f"transport/link/tls/{k}:{json.dumps(str(v))}")]
-
-
-def tls_client(endpoint: str, ca: Path, pair: tuple[Path, Path] | None, mode: str = "client") -> zenoh.Config:
-    """A session dialling ``endpoint`` over TLS, trusting ``ca``, presenting ``pair`` (cert, key) or none."""
-    conf = peer_config(endpoint, mode)
-    tls: dict[str, object] = {"root_ca_certificate": str(ca)}
-    if pair is not None:
-        tls |= {"connect_certificate": str(pair[0]), "connect_private_key": str(pair[1]), "enable_mtls": True}
-    conf.insert_json5("transport/link/tls", json.dumps(tls))
-    conf.insert_json5("scouting/gossip/enabled", "false")
-    conf.insert_json5("connect/timeout_ms", "3000" if mode == "client" else "0")
-    return conf
 
 
 class MtlsStack(Stack):
