@@ -9,6 +9,10 @@
 #   TELEOP_DELAY=0.25 docker compose up -d --build       # docker-compose v1 works the same way
 #   docker compose down                                   # removes containers and networks
 #
+# Secured (mutual TLS on every link, access control by certificate identity), docs/deploy.md:
+#   teleop secure init secrets --tls --mount-point /secrets
+#   TELEOP_SECRETS=$PWD/secrets docker compose -f docker-compose.yml -f docker-compose.secure.yml up -d --build
+#
 # Everything is set by environment variables (defaults below) that become the same CLI flags as on
 # bare metal; `docker compose config` shows the result. TELEOP_CLOCK=lockstep runs the sites on the
 # proxy's lockstep clock (docs/transport.md): the run is then the in-process experiment's, exactly. The delay is changed at run time through

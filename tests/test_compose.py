@@ -20,6 +20,8 @@ is skipped with the reason. The probe and the checks are ``tests/harness/sites.p
 
 from __future__ import annotations
 
+import base64
+import contextlib
 import hashlib
 import json
 import os
@@ -36,6 +38,8 @@ import pytest
 from tests.harness.net import free_port
 from tests.harness.sites import (
     DELAY,
+    PROBE,
+    K,
     Runner,
     check_link_cut,
     check_lockstep_run,
@@ -162,11 +166,13 @@ class Stack:
         assert cid, f"no container for {service}"
         return cid
 
-    def runner(self, service: str) -> Runner:
+    def runner(self, service: str, config: str | None = None) -> Runner:
+        """Probes run in ``service``'s container (starting from the Zenoh file ``config`` there, if given)."""
         # `docker exec` on the service's container: what `compose exec -T` does, without starting
         # a compose process (docker-compose v1 is a Python program) for every probe.
         cid = self.container(service)
-        return lambda spec: start_probe(["docker", "exec", cid, "python3"], spec)
+        extra = {"config": config} if config else {}
+        return lambda spec: start_probe(["docker", "exec", cid, "python3"], {**spec, **extra})
 
     def networks(self, service: str) -> dict[str, str]:
         """Network name (without the project prefix) -> the container's address on it."""
@@ -189,8 +195,9 @@ class Stack:
             time.sleep(1)
 
 
-@pytest.fixture
-def stack() -> Iterator[Stack]:
+@contextlib.contextmanager
+def compose_up(files: list[str], extra_env: dict[str, str] | None = None) -> Iterator[Stack]:
+    """Build the image, bring ``files`` up (lockstep, jitter and loss) under a unique project, tear down."""
     reason = docker_engine()
     if reason:
         print(f"SKIP test_compose: {reason}")
@@ -204,11 +211,11 @@ def stack() -> Iterator[Stack]:
     project = f"teleop-test-{os.getpid()}-{int(time.time()) % 100000}"
     env = {**os.environ, "COMPOSE_PROJECT_NAME": project, "TELEOP_IMAGE": image, "TELEOP_DELAY": str(DELAY),
            "TELEOP_WEB_PORT": str(free_port()), "TELEOP_SCENARIO": "paper-2dof-sine", "TELEOP_CLOCK": "lockstep",
-           "TELEOP_JITTER": str(JITTER), "TELEOP_LOSS": str(LOSS)}
+           "TELEOP_JITTER": str(JITTER), "TELEOP_LOSS": str(LOSS), **(extra_env or {})}
     for var in ("TELEOP_PREFIX", "ZENOH_CONFIG"):
         env.pop(var, None)
     services = ["router_m", "router_s", "master", "slave", "netem", "web"]
-    st = Stack([*cmd, "-f", str(ROOT / "docker-compose.yml")], env, services)
+    st = Stack([*cmd, *(a for f in files for a in ("-f", str(ROOT / f)))], env, services)
     try:
         st("up", "-d", "--no-build", *services, timeout=900)
         t_up = st.wait_healthy()
@@ -222,6 +229,12 @@ def stack() -> Iterator[Stack]:
         assert down.returncode == 0, down.stderr
         left = _run(["docker", "ps", "-aq", "--filter", f"label=com.docker.compose.project={project}"]).stdout
         assert not left.strip(), f"containers left after down: {left}"
+
+
+@pytest.fixture
+def stack() -> Iterator[Stack]:
+    with compose_up(["docker-compose.yml"]) as st:
+        yield st
 
 
 # Cold (no image in the engine), the fixture debootstraps a base and builds the image: 3-5 min here,
@@ -258,3 +271,70 @@ def test_compose_two_sites_through_netem(stack: Stack) -> None:
     resumed = wait_resumed(stack.runner("slave"), s_ep)
     print(f"slave resumed {resumed:.1f} s after netem restarted; checks took {time.monotonic() - t0:.0f} s")
     print(f"report: {json.dumps(report)}")
+
+
+@pytest.fixture
+def secure_stack(tmp_path: Path) -> Iterator[tuple[Stack, Path]]:
+    secrets = tmp_path / "secrets"
+    made = subprocess.run([sys.executable, "-m", "teleop_lab.shared.cli", "secure", "init", str(secrets), "--tls",
+                           "--mount-point", "/secrets"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert made.returncode == 0, made.stderr
+    with compose_up(["docker-compose.yml", "docker-compose.secure.yml"], {"TELEOP_SECRETS": str(secrets)}) as st:
+        yield st, secrets
+
+
+def stranger(stack: Stack, image: str, network: str, spec: dict, mounts: list[tuple[Path, str]] = ()) -> \
+        subprocess.CompletedProcess:
+    """The probe in a fresh container on ``network`` of the stack (not one of its services)."""
+    vols = [a for src, dst in mounts for a in ("-v", f"{src}:{dst}:ro")]
+    return _run(["docker", "run", "--rm", "--network", f"{stack.env['COMPOSE_PROJECT_NAME']}_{network}", *vols,
+                 "--entrypoint", "python3", image, "-c", PROBE, json.dumps(spec)], timeout=120, check=False)
+
+
+@pytest.mark.timeout(1800)
+def test_secure_compose_tracks_over_mtls_and_strangers_cannot_publish_to_the_slave(
+        secure_stack: tuple[Stack, Path]) -> None:
+    """docker-compose.secure.yml: every link mutual TLS, access control by certificate identity.
+
+    The run is still the in-process experiment's, bit for bit (lockstep, jitter and loss); on the
+    slave's network a container without a certificate cannot open a session (plain TCP, or TLS
+    without a client certificate); one holding the web's valid certificate is connected (its
+    operator command reaches the slave's site) but its ``link/master/state`` never does.
+    """
+    stack, secrets = secure_stack
+    m_ep, s_ep = "tls/router_m:7447", "tls/router_s:7447"
+    master = stack.runner("master", "/secrets/tls-master.json5")
+    slave = stack.runner("slave", "/secrets/tls-slave.json5")
+    wait_resumed(slave, s_ep)
+    m, s = sample_sites(master, slave, m_ep, s_ep)
+    report = check_lockstep_run(m, s, DELAY, JITTER, LOSS)
+    print(f"over mutual TLS: {json.dumps(report)}")
+    image = stack.env["TELEOP_IMAGE"]
+    refused = {"plain TCP, no certificate": {"connect": "tcp/router_s:7447"},
+               "TLS, no client certificate": {"connect": s_ep, "config": "/secrets/ca-only.json5"}}
+    (secrets / "ca-only.json5").write_text(json.dumps({"transport": {"link": {"tls": {
+        "root_ca_certificate": "/secrets/ca.pem"}}}}))
+    (secrets / "ca-only.json5").chmod(0o644)
+    for what, spec in refused.items():
+        out = stranger(stack, image, "slave_site", {**spec, "put": [[K.link_master_state, "cm9ndWU=", 5]]},
+                       [(secrets / "ca.pem", "/secrets/ca.pem"), (secrets / "ca-only.json5", "/secrets/ca-only.json5")])
+        print(f"{what}: exit {out.returncode}, {out.stderr.strip().splitlines()[-1][:200] if out.stderr else ''}")
+        assert out.returncode != 0 and "ZError" in out.stderr, f"{what}: a session opened\n{out.stdout[-500:]}"
+    # Another node's valid certificate: connected, but it may write only what the web may write.
+    rogue = b"rogue"
+    listen = slave({"connect": s_ep, "seconds": 12.0, "sub": [K.link_master_state, K.operator_command]})
+    time.sleep(4.0)  # the listener's subscriptions reach the router first
+    web = [(secrets / n, f"/secrets/{n}") for n in ("ca.pem", "web.pem", "web-key.pem", "tls-web.json5")]
+    b64 = base64.b64encode(rogue).decode()
+    puts = [[K.operator_command, b64, 200], [K.link_master_state, b64, 200]]
+    out = stranger(stack, image, "slave_site", {"connect": s_ep, "config": "/secrets/tls-web.json5", "put": puts},
+                   web)
+    assert out.returncode == 0, out.stderr[-2000:]
+    heard = finish(listen)
+    commands = sum(1 for _, p in heard.samples.get(K.operator_command, []) if p == rogue)
+    links = sum(1 for _, p in heard.samples.get(K.link_master_state, []) if p == rogue)
+    real = len(heard.samples.get(K.link_master_state, []))
+    print(f"with the web's certificate on the slave's network: operator/command {commands} of 200 arrived, "
+          f"link/master/state {links} of 200 (the proxy's own {real} meanwhile)")
+    assert commands > 0, "the control failed: the web's certificate did not connect, so nothing was tested"
+    assert links == 0 and real > 0, "a stranger's link/master/state reached the slave's site"

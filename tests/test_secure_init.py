@@ -86,3 +86,28 @@ def test_the_repository_holds_no_working_secret() -> None:
         if name.endswith("credentials.txt"):
             found.append(f"{name}: a credentials file")
     assert not found, "\n".join(found)
+
+
+def test_init_tls_makes_a_ca_a_certificate_per_node_and_the_certificate_acl(tmp_path: Path) -> None:
+    from teleop_lab.shared.transport.secure import NODES, TLS_CLIENTS
+
+    d = tmp_path / "s"
+    out = teleop("secure", "init", str(d), "--tls", "--mount-point", "/secrets")
+    assert out.returncode == 0, out.stderr
+    for node in NODES:
+        cert = str(d / f"{node}.pem")
+        verified = subprocess.run(["openssl", "verify", "-CAfile", str(d / "ca.pem"), cert], capture_output=True,
+                                  text=True)
+        assert verified.returncode == 0, verified.stderr
+        text = subprocess.run(["openssl", "x509", "-in", cert, "-noout", "-subject", "-ext", "subjectAltName"],
+                              capture_output=True, text=True, check=True).stdout
+        assert f"CN = {node}" in text and f"DNS:{node}" in text and "IP Address:127.0.0.1" in text
+    assert stat.S_IMODE((d / "ca-key.pem").stat().st_mode) == 0o600
+    router = json.loads((d / "tls-router.json5").read_text().split("\n", 1)[1])
+    assert router["transport"]["link"]["tls"] == {"root_ca_certificate": "/secrets/ca.pem", "enable_mtls": True}
+    subjects = {s["id"]: s for s in router["access_control"]["subjects"]}
+    assert subjects["master"]["cert_common_names"] == ["master"] and "usernames" not in subjects["master"]
+    assert subjects["operator"]["cert_common_names"] == ["web"]
+    for node in TLS_CLIENTS:
+        tls = json.loads((d / f"tls-{node}.json5").read_text().split("\n", 1)[1])["transport"]["link"]["tls"]
+        assert tls["connect_certificate"] == f"/secrets/{node}.pem" and tls["enable_mtls"] is True

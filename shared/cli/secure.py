@@ -26,14 +26,21 @@ def main(argv: list[str] | None = None) -> int:
                                                         "stop working)")
     p.add_argument("--templates", type=Path, default=TEMPLATES, metavar="DIR",
                    help="the templates (default: the repository's deploy/zenoh)")
+    p.add_argument("--tls", action="store_true",
+                   help="also a certificate authority, a certificate per node and the mutual-TLS configurations "
+                        "with access control by certificate identity (docker-compose.secure.yml)")
+    p.add_argument("--mount-point", metavar="PATH",
+                   help="where the services see DIR (the compose stack: /secrets); the TLS files name their "
+                        "certificates under it (default: DIR itself)")
     args = ap.parse_args(argv)
     try:
-        written = init(args.directory, args.templates, args.force)
+        written = init(args.directory, args.templates, args.force, args.tls, args.mount_point)
     except (TemplateError, OSError) as exc:
         print(f"error: teleop secure init: {exc}", file=sys.stderr)
         return 2
     roles = client_roles(args.templates)
-    print(f"wrote {len(written)} files into {args.directory} (owner-only): " + ", ".join(p.name for p in written))
+    print(f"wrote {len(written)} files into {args.directory} (a directory only its owner may enter): "
+          + ", ".join(p.name for p in written))
     print(f"roles: {', '.join(sorted(set(roles.values())))}; start the router with "
           f"`teleop router -c {args.directory / 'router.json5'}` and each service with its own file, e.g. "
           f"`teleop master -c {args.directory / 'master.json5'} -m client`")

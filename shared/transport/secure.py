@@ -53,8 +53,18 @@ def client_roles(templates: Path) -> dict[str, str]:
     return roles
 
 
-def init(directory: Path, templates: Path = TEMPLATES, force: bool = False) -> list[Path]:
+def init(directory: Path, templates: Path = TEMPLATES, force: bool = False, tls: bool = False,
+         mount_point: str | None = None) -> list[Path]:
     """Write a deployment with fresh passwords into ``directory``; the files written.
+
+    Args:
+        directory: Where to write (created 0700 if missing).
+        templates: The templates (the repository's deploy/zenoh).
+        force: Replace a deployment already there.
+        tls: Also a certificate authority, a certificate per node (:data:`NODES`) and the
+            configuration of mutual TLS with access control by certificate identity (:func:`tls_files`).
+        mount_point: Where the services will see ``directory`` (``/secrets`` in the compose
+            stack); the TLS files name their certificates under it. Default: ``directory`` itself.
 
     Raises:
         TemplateError: the templates are missing or hold no client, or ``directory`` already holds
@@ -66,7 +76,7 @@ def init(directory: Path, templates: Path = TEMPLATES, force: bool = False) -> l
     roles = client_roles(templates)
     if not roles:
         raise TemplateError(f"no client template in {templates} (a *.json5 with user and password {PLACEHOLDER!r})")
-    names = ["credentials.txt", ROUTER, *roles]
+    names = ["credentials.txt", ROUTER, *roles, *(tls_names() if tls else [])]
     if (taken := [n for n in names if (directory / n).exists()]) and not force:
         raise TemplateError(f"{directory} already holds {', '.join(taken)}: pass --force to replace them "
                             f"(the old passwords then stop working)")
@@ -77,15 +87,104 @@ def init(directory: Path, templates: Path = TEMPLATES, force: bool = False) -> l
              directory / ROUTER: _instance(router, str(credentials.resolve()))}
     for name, role in roles.items():
         files[directory / name] = _instance(templates / name, passwords[role])
+    modes = dict.fromkeys(files, 0o600)
+    if tls:
+        for name, (text, mode) in tls_files(router, mount_point or str(directory.resolve())).items():
+            files[directory / name], modes[directory / name] = text, mode
     for path, text in files.items():
         # Written whole under a temporary name, then renamed: a deployment is never half-written.
         tmp = path.with_name(f".{path.name}.tmp")
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, modes[path])
         with os.fdopen(fd, "w") as f:
             f.write(text)
+        os.chmod(tmp, modes[path])  # not narrowed by the umask
     for path in files:
         os.replace(path.with_name(f".{path.name}.tmp"), path)
     return list(files)
+
+
+#: The nodes that get a certificate (its common name and its DNS name in the compose stack).
+NODES = ("router_m", "router_s", "master", "slave", "netem", "web", "monitor")
+#: The clients among them: each gets ``tls-NODE.json5``; the routers share ``tls-router.json5``.
+TLS_CLIENTS = ("master", "slave", "netem", "web", "monitor")
+
+
+def tls_names() -> list[str]:
+    """The files :func:`tls_files` writes."""
+    return ["ca.pem", "ca-key.pem", *(f"{n}{x}" for n in NODES for x in (".pem", "-key.pem")), "tls-router.json5",
+            *(f"tls-{n}.json5" for n in TLS_CLIENTS)]
+
+
+def tls_files(router_template: Path, mount_point: str) -> dict[str, tuple[str, int]]:
+    """File name -> (text, mode) of a mutual-TLS deployment with access control by certificate CN.
+
+    A certificate authority made here (its key stays in the directory: move it somewhere safe, it
+    signs whatever it is given), one EC P-256 certificate per node with CN = the node's name and
+    subjectAltNames ``DNS:NAME, DNS:localhost, IP:127.0.0.1`` (rustls checks the name dialled
+    against these); ``tls-router.json5``, a router demanding a client certificate, with the access
+    control of ``router_template`` whose subjects name certificate common names instead of user
+    names (the routers' own listening certificate is given on their command line); and
+    ``tls-NODE.json5`` per client, presenting the node's certificate.
+
+    Private keys are 0644 inside the 0700 directory: the container user (uid 10001) reads its key
+    through a bind mount, and the directory keeps other users of the host out. The CA key is 0600.
+
+    Raises:
+        TemplateError: openssl is missing or fails.
+    """
+    import json
+    import shutil
+    import subprocess
+    import tempfile
+
+    import zenoh
+
+    if shutil.which("openssl") is None:
+        raise TemplateError("--tls needs openssl on PATH")
+    out: dict[str, tuple[str, int]] = {}
+    with tempfile.TemporaryDirectory() as tmp_name:
+        tmp = Path(tmp_name)
+
+        def openssl(*args: str, stdin: bytes | None = None) -> bytes:
+            p = subprocess.run(["openssl", *args], input=stdin, capture_output=True, cwd=tmp)
+            if p.returncode != 0:
+                raise TemplateError(f"openssl {args[0]} failed: {p.stderr.decode(errors='replace').strip()[:300]}")
+            return p.stdout
+
+        def newkey(path: str) -> None:  # PKCS#8 PEM: the format rustls reads as it is
+            openssl("genpkey", "-algorithm", "EC", "-pkeyopt", "ec_paramgen_curve:P-256", "-out", path)
+
+        newkey("ca-key.pem")
+        openssl("req", "-x509", "-new", "-key", "ca-key.pem", "-sha256", "-days", "825", "-subj",
+                "/CN=teleop-lab deployment CA", "-addext", "basicConstraints=critical,CA:TRUE",
+                "-addext", "keyUsage=critical,keyCertSign,cRLSign", "-out", "ca.pem")
+        for node in NODES:
+            newkey(f"{node}-key.pem")
+            (tmp / "ext").write_text("basicConstraints=critical,CA:FALSE\nkeyUsage=critical,digitalSignature\n"
+                                     "extendedKeyUsage=serverAuth,clientAuth\n"
+                                     f"subjectAltName=DNS:{node},DNS:localhost,IP:127.0.0.1\n")
+            csr = openssl("req", "-new", "-key", f"{node}-key.pem", "-subj", f"/CN={node}")
+            openssl("x509", "-req", "-CA", "ca.pem", "-CAkey", "ca-key.pem", "-CAcreateserial", "-sha256",
+                    "-days", "825", "-extfile", "ext", "-out", f"{node}.pem", stdin=csr)
+            out[f"{node}.pem"] = ((tmp / f"{node}.pem").read_text(), 0o644)
+            out[f"{node}-key.pem"] = ((tmp / f"{node}-key.pem").read_text(), 0o644)
+        out["ca.pem"] = ((tmp / "ca.pem").read_text(), 0o644)
+        out["ca-key.pem"] = ((tmp / "ca-key.pem").read_text(), 0o600)
+    at = mount_point.rstrip("/")
+    acl = json.loads(zenoh.Config.from_json5(router_template.read_text()).get_json("access_control"))
+    for subject in acl["subjects"]:
+        subject["cert_common_names"] = subject.pop("usernames")
+    quiet = {"multicast": {"enabled": False}, "gossip": {"enabled": False}}
+    head = "// Written by `teleop secure init --tls`: mutual TLS, access control by certificate common name.\n"
+    router = {"mode": "router", "scouting": quiet, "access_control": acl,
+              "transport": {"link": {"tls": {"root_ca_certificate": f"{at}/ca.pem", "enable_mtls": True}}}}
+    out["tls-router.json5"] = (head + json.dumps(router, indent=2) + "\n", 0o644)
+    for node in TLS_CLIENTS:
+        tls = {"root_ca_certificate": f"{at}/ca.pem", "connect_certificate": f"{at}/{node}.pem",
+               "connect_private_key": f"{at}/{node}-key.pem", "enable_mtls": True}
+        client = {"mode": "client", "scouting": quiet, "transport": {"link": {"tls": tls}}}
+        out[f"tls-{node}.json5"] = (head + json.dumps(client, indent=2) + "\n", 0o644)
+    return out
 
 
 def _instance(template: Path, secret: str) -> str:

@@ -32,8 +32,10 @@ DT = 1e-3
 
 # A Zenoh client small enough to pass as `python3 -c` into a container or a network namespace.
 # argv[1] is a JSON spec: "tcp" [[host, port]] to try to connect to (before Zenoh), "connect" one
-# router endpoint, "get" [[selector, payload]], "sub" [keys] collected for "seconds", "alive" a
-# liveliness key expression. Prints one JSON object; payloads come back base64-encoded.
+# router endpoint, "config" a Zenoh configuration file to start from (e.g. a TLS client's), "get"
+# [[selector, payload]], "sub" [keys] collected for "seconds", "put" [[key, base64 payload, count]]
+# sent 100 a second once the subscribers are declared, "alive" a liveliness key expression. Prints
+# one JSON object; payloads come back base64-encoded.
 PROBE = r"""
 import base64, json, socket, sys, time
 spec = json.loads(sys.argv[1])
@@ -46,7 +48,7 @@ for host, port in spec.get("tcp", []):
         out["tcp"].append([host, port, type(e).__name__])
 if spec.get("connect"):
     import zenoh
-    c = zenoh.Config()
+    c = zenoh.Config.from_file(spec["config"]) if spec.get("config") else zenoh.Config()
     for k, v in (("mode", '"client"'), ("connect/endpoints", json.dumps([spec["connect"]])),
                  ("scouting/multicast/enabled", "false"), ("scouting/gossip/enabled", "false")):
         c.insert_json5(k, v)
@@ -60,7 +62,12 @@ if spec.get("connect"):
         got = {k: [] for k in spec.get("sub", [])}
         subs = [s.declare_subscriber(k, lambda x, l=l: l.append((time.time(), x.payload.to_bytes())))
                 for k, l in got.items()]
-        time.sleep(spec.get("seconds", 0))
+        t_end = time.time() + spec.get("seconds", 0)
+        for key, payload, count in spec.get("put", []):
+            for _ in range(count):
+                s.put(key, base64.b64decode(payload))
+                time.sleep(0.01)
+        time.sleep(max(0.0, t_end - time.time()))
         for sub in subs:
             sub.undeclare()
         if spec.get("alive"):
