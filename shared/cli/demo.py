@@ -405,7 +405,7 @@ def lockstep_series(master: list[bytes], slave: list[bytes], truth: list[bytes],
     return rec.arrays()
 
 
-def _open(endpoint: str, stop: threading.Event, mode: str) -> zenoh.Session | None:
+def _open(endpoint: str, stop: threading.Event, mode: str = "client") -> zenoh.Session | None:
     """Open the demo's own session, retrying while the router starts (it may take seconds to import).
 
     On the real-time clock a client: what the demo receives comes through the router, never over a
