@@ -111,3 +111,21 @@ def test_init_tls_makes_a_ca_a_certificate_per_node_and_the_certificate_acl(tmp_
     for node in TLS_CLIENTS:
         tls = json.loads((d / f"tls-{node}.json5").read_text().split("\n", 1)[1])["transport"]["link"]["tls"]
         assert tls["connect_certificate"] == f"/secrets/{node}.pem" and tls["enable_mtls"] is True
+
+
+def test_init_tls_takes_the_names_nodes_are_dialled_by_and_refuses_bad_ones(tmp_path: Path) -> None:
+    d = tmp_path / "s"
+    out = teleop("secure", "init", str(d), "--tls", "--san", "router_s=DNS:slave-lab.example.org,IP:10.0.0.2")
+    assert out.returncode == 0, out.stderr
+    text = subprocess.run(["openssl", "x509", "-in", str(d / "router_s.pem"), "-noout", "-ext", "subjectAltName"],
+                          capture_output=True, text=True, check=True).stdout
+    assert "DNS:slave-lab.example.org" in text and "IP Address:10.0.0.2" in text and "DNS:router_s" not in text
+    # Each mistake named, and nothing written.
+    for args, said in ((["--tls", "--san", "robot=DNS:x"], "no such node"),
+                       (["--tls", "--san", "slave=host.example"], "is not DNS:NAME"),
+                       (["--tls", "--san", "slave"], "expected NODE="),
+                       (["--san", "slave=DNS:x"], "--san needs --tls")):
+        bad = tmp_path / "bad"
+        out = teleop("secure", "init", str(bad), *args)
+        assert out.returncode == 2 and said in out.stderr, (args, out.stderr)
+        assert not bad.exists()

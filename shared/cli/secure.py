@@ -32,9 +32,23 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--mount-point", metavar="PATH",
                    help="where the services see DIR (the compose stack: /secrets); the TLS files name their "
                         "certificates under it (default: DIR itself)")
+    p.add_argument("--san", action="append", default=[], metavar="NODE=SAN,...",
+                   help="with --tls: the subjectAltNames of NODE's certificate, the names others dial it by "
+                        "(e.g. router_s=DNS:slave-lab.example.org,IP:10.0.0.2; default: DNS:NODE,DNS:localhost,"
+                        "IP:127.0.0.1); repeat per node")
     args = ap.parse_args(argv)
+    sans = {}
+    for item in args.san:
+        node, sep, entries = item.partition("=")
+        if not sep or not entries:
+            print(f"error: teleop secure init: --san {item}: expected NODE=DNS:NAME,IP:ADDRESS,...", file=sys.stderr)
+            return 2
+        sans[node] = entries
+    if sans and not args.tls:
+        print("error: teleop secure init: --san needs --tls", file=sys.stderr)
+        return 2
     try:
-        written = init(args.directory, args.templates, args.force, args.tls, args.mount_point)
+        written = init(args.directory, args.templates, args.force, args.tls, args.mount_point, sans)
     except (TemplateError, OSError) as exc:
         print(f"error: teleop secure init: {exc}", file=sys.stderr)
         return 2

@@ -54,7 +54,7 @@ def client_roles(templates: Path) -> dict[str, str]:
 
 
 def init(directory: Path, templates: Path = TEMPLATES, force: bool = False, tls: bool = False,
-         mount_point: str | None = None) -> list[Path]:
+         mount_point: str | None = None, sans: dict[str, str] | None = None) -> list[Path]:
     """Write a deployment with fresh passwords into ``directory``; the files written.
 
     Args:
@@ -65,12 +65,15 @@ def init(directory: Path, templates: Path = TEMPLATES, force: bool = False, tls:
             configuration of mutual TLS with access control by certificate identity (:func:`tls_files`).
         mount_point: Where the services will see ``directory`` (``/secrets`` in the compose
             stack); the TLS files name their certificates under it. Default: ``directory`` itself.
+        sans: Node -> its certificate's subjectAltName entries (``DNS:slave-lab.example.org,IP:10.0.0.2``),
+            instead of the default ``DNS:NODE,DNS:localhost,IP:127.0.0.1``: the names other nodes dial.
 
     Raises:
         TemplateError: the templates are missing or hold no client, or ``directory`` already holds
             a deployment and ``force`` is off (nothing is written then).
     """
     router = templates / ROUTER
+    sans = check_sans(sans or {})
     if not router.is_file():
         raise TemplateError(f"no {ROUTER} in {templates}: pass --templates DIR (the repository's deploy/zenoh)")
     roles = client_roles(templates)
@@ -89,7 +92,7 @@ def init(directory: Path, templates: Path = TEMPLATES, force: bool = False, tls:
         files[directory / name] = _instance(templates / name, passwords[role])
     modes = dict.fromkeys(files, 0o600)
     if tls:
-        for name, (text, mode) in tls_files(router, mount_point or str(directory.resolve())).items():
+        for name, (text, mode) in tls_files(router, mount_point or str(directory.resolve()), sans).items():
             files[directory / name], modes[directory / name] = text, mode
     for path, text in files.items():
         # Written whole under a temporary name, then renamed: a deployment is never half-written.
@@ -109,21 +112,44 @@ NODES = ("router_m", "router_s", "master", "slave", "netem", "web", "monitor")
 TLS_CLIENTS = ("master", "slave", "netem", "web", "monitor")
 
 
+def default_san(node: str) -> str:
+    """A node's subjectAltNames unless given: its name (as in the compose stack) and loopback."""
+    return f"DNS:{node},DNS:localhost,IP:127.0.0.1"
+
+
 def tls_names() -> list[str]:
     """The files :func:`tls_files` writes."""
     return ["ca.pem", "ca-key.pem", *(f"{n}{x}" for n in NODES for x in (".pem", "-key.pem")), "tls-router.json5",
             *(f"tls-{n}.json5" for n in TLS_CLIENTS)]
 
 
-def tls_files(router_template: Path, mount_point: str) -> dict[str, tuple[str, int]]:
+def check_sans(sans: dict[str, str]) -> dict[str, str]:
+    """``sans`` if every node is one of :data:`NODES` and every entry ``DNS:name`` or ``IP:address``.
+
+    Raises:
+        TemplateError: naming the node or entry that is wrong.
+    """
+    for node, entries in sans.items():
+        if node not in NODES:
+            raise TemplateError(f"--san {node}=...: no such node (the nodes: {', '.join(NODES)})")
+        for entry in entries.split(","):
+            kind, _, value = entry.partition(":")
+            if kind not in ("DNS", "IP") or not value or any(c.isspace() for c in value):
+                raise TemplateError(f"--san {node}={entries}: {entry!r} is not DNS:NAME or IP:ADDRESS")
+    return sans
+
+
+def tls_files(router_template: Path, mount_point: str,
+              sans: dict[str, str] | None = None) -> dict[str, tuple[str, int]]:
     """File name -> (text, mode) of a mutual-TLS deployment with access control by certificate CN.
 
     A certificate authority made here (its key stays in the directory: move it somewhere safe, it
     signs whatever it is given), one EC P-256 certificate per node with CN = the node's name and
-    subjectAltNames ``DNS:NAME, DNS:localhost, IP:127.0.0.1`` (rustls checks the name dialled
-    against these); ``tls-router.json5``, a router demanding a client certificate, with the access
-    control of ``router_template`` whose subjects name certificate common names instead of user
-    names (the routers' own listening certificate is given on their command line); and
+    subjectAltNames ``DNS:NAME, DNS:localhost, IP:127.0.0.1`` unless ``sans`` names others (rustls
+    checks the name dialled against these); ``tls-router.json5``, a router demanding a client
+    certificate, with the access control of ``router_template`` whose subjects name certificate
+    common names instead of user names (the routers' own listening certificate is given on their
+    command line); and
     ``tls-NODE.json5`` per client, presenting the node's certificate.
 
     Private keys are 0644 inside the 0700 directory: the container user (uid 10001) reads its key
@@ -162,7 +188,7 @@ def tls_files(router_template: Path, mount_point: str) -> dict[str, tuple[str, i
             newkey(f"{node}-key.pem")
             (tmp / "ext").write_text("basicConstraints=critical,CA:FALSE\nkeyUsage=critical,digitalSignature\n"
                                      "extendedKeyUsage=serverAuth,clientAuth\n"
-                                     f"subjectAltName=DNS:{node},DNS:localhost,IP:127.0.0.1\n")
+                                     f"subjectAltName={(sans or {}).get(node, default_san(node))}\n")
             csr = openssl("req", "-new", "-key", f"{node}-key.pem", "-subj", f"/CN={node}")
             openssl("x509", "-req", "-CA", "ca.pem", "-CAkey", "ca-key.pem", "-CAcreateserial", "-sha256",
                     "-days", "825", "-extfile", "ext", "-out", f"{node}.pem", stdin=csr)
