@@ -28,7 +28,7 @@ from teleop_lab.shared.scenario import load
 from teleop_lab.shared.transport import live_metrics as live
 from teleop_lab.shared.transport.publish import declare_control_publisher
 from tests.harness.net import free_port, wait_for
-from tests.harness.procs import ROOT
+from tests.harness.procs import ROOT, services_on_port
 from tests.harness.stack import DELAY, SCENARIO, K, Stack, peak
 
 SC = load(SCENARIO)
@@ -180,12 +180,6 @@ def test_bad_payloads_are_counted_and_ignored(stack: Callable[..., Stack]) -> No
         assert 0 < lines <= 10, (n, lines)
 
 
-def _on_port(port: int) -> list[int]:
-    """Pids of the services started for ``port`` (their command lines name the endpoint)."""
-    out = subprocess.run(["pgrep", "-f", f"shared.cli .*127.0.0.1:{port}"], capture_output=True, text=True)
-    return [int(p) for p in out.stdout.split()]
-
-
 def _demo(port: int, *args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "teleop_lab.shared.cli",
                            "demo", "--headless", "--router-port", str(port), *args],
@@ -198,7 +192,7 @@ def test_demo_lockstep_prints_the_experiments_summary(tmp_path: Path) -> None:
     lines = [line.removeprefix("[demo] ") for line in out.stdout.splitlines() if line.startswith("[demo]")]
     print("\n" + "\n".join(lines))
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
-    assert wait_for(lambda: not _on_port(port), 5.0), "processes left behind"
+    assert wait_for(lambda: not services_on_port(port), 5.0), "processes left behind"
     got = json.loads((tmp_path / "s.json").read_text())
     want = jsonable(run(scenario=load(SCENARIO, {"duration": 2.0})).metrics)
     assert isinstance(want, dict)
@@ -214,7 +208,7 @@ def test_demo_headless_duration(tmp_path: Path) -> None:
     print("\n" + "\n".join(line for line in out.stdout.splitlines() if line.startswith("[demo]")))
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
     assert "summary" in out.stdout and f"router on tcp/127.0.0.1:{port}" in out.stdout
-    assert wait_for(lambda: not _on_port(port), 5.0), "processes left behind"
+    assert wait_for(lambda: not services_on_port(port), 5.0), "processes left behind"
     summary = json.loads((tmp_path / "s.json").read_text())
     assert summary["tracking"]["samples"] > 0 and summary["undecodable"] == 0
 
@@ -232,7 +226,7 @@ def test_demo_stops_on_sigterm(tmp_path: Path) -> None:
         rest, _ = demo.communicate(timeout=30)
         print(f"\n{rest.splitlines()[-1]}")
         assert demo.returncode == 0 and "stopped on SIGTERM" in rest
-        assert wait_for(lambda: not _on_port(port), 5.0), "processes left behind"
+        assert wait_for(lambda: not services_on_port(port), 5.0), "processes left behind"
     finally:
         if demo.poll() is None:
             demo.kill()

@@ -23,6 +23,7 @@ from teleop_lab.shared.record.mcap_reader import read_record
 from teleop_lab.shared.transport.keys import Keys
 from teleop_lab.shared.transport.lockstep import SeqStream
 from tests.harness.net import free_port, wait_for, zconf
+from tests.harness.procs import services_on_port
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -115,7 +116,7 @@ def test_demo_restarts_the_proxy_the_slave_holds_and_resumes_and_the_sixth_crash
         demo.wait(r"master exited \(status -9\), its crash 6 within 60 s \(restarted 5 times\): giving up, "
                   r"stopping all", 60.0, mark)
         assert demo.proc.wait(60) == 1
-        assert wait_for(lambda: not left_on(demo.port), 10.0), f"left running: {left_on(demo.port)}"
+        assert wait_for(lambda: not services_on_port(demo.port), 10.0), f"left running: {services_on_port(demo.port)}"
         sub.undeclare()
     finally:
         if session is not None:
@@ -198,7 +199,7 @@ def test_demo_no_restart_stops_all_on_the_first_death() -> None:
         demo.wait(r"\[demo\] all services up", 240.0)
         os.kill(demo.pid("netem"), signal.SIGKILL)
         assert demo.proc.wait(60) == 1
-        assert wait_for(lambda: not left_on(demo.port), 10.0), f"left running: {left_on(demo.port)}"
+        assert wait_for(lambda: not services_on_port(demo.port), 10.0), f"left running: {services_on_port(demo.port)}"
     finally:
         demo.close()
     assert demo.said(r"netem exited unexpectedly \(status -9\): stopping all \(--no-restart\)")
@@ -210,9 +211,3 @@ def test_no_restart_is_in_the_help() -> None:
                          capture_output=True, text=True, timeout=60)
     text = " ".join(out.stdout.split())  # argparse wraps the help
     assert "--no-restart" in text and "up to 5 times within 60 s; its 6th crash stops all" in text
-
-
-def left_on(port: int) -> list[int]:
-    """Pids of the demo's services for ``port`` (their command lines name the endpoint)."""
-    out = subprocess.run(["pgrep", "-f", f"shared.cli .*127.0.0.1:{port}"], capture_output=True, text=True)
-    return [int(p) for p in out.stdout.split()]

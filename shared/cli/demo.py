@@ -324,13 +324,13 @@ def run_lockstep(args: argparse.Namespace, scenario: Scenario, session: zenoh.Se
     # miss a sample in flight. The proxy waits for this token, after the subscribers: no step is missed.
     peers = 3 + (not args.headless)  # netem, slave, master (and web); the recorder is a client
     end = time.monotonic() + READY_S
-    while len(list(session.info.peers_zid())) < peers and time.monotonic() < end and not stop.wait(0.05):
+    while (linked := len(list(session.info.peers_zid()))) < peers and time.monotonic() < end \
+            and not stop.wait(0.05):
         if why := sup.poll():
             say("demo", why)
             return 1
-    if len(list(session.info.peers_zid())) < peers and not stop.is_set():
-        say("demo", f"linked to {len(list(session.info.peers_zid()))} of the {peers} peer services after "
-                    f"{READY_S:g} s: not starting the clock")
+    if linked < peers and not stop.is_set():
+        say("demo", f"linked to {linked} of the {peers} peer services after {READY_S:g} s: not starting the clock")
         return 1
     token = session.liveliness().declare_token(keys.alive("demo"))
     steps = int(round(scenario.duration / scenario.dt)) if args.duration else None

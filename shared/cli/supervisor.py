@@ -84,9 +84,6 @@ def spawn(name: str, args: list[str], url_seen: threading.Event | None = None) -
     return Child(name, list(args), proc, thread, url_seen)
 
 
-#: The former name of :func:`spawn`.
-start = spawn
-
 
 def stop_all(children: list[Child]) -> None:
     """SIGTERM every process group, SIGKILL what is left after ``GRACE_S``, reap everything."""

@@ -44,3 +44,9 @@ def stop(proc: subprocess.Popen, timeout: float = 10.0) -> int:
         except subprocess.TimeoutExpired:
             kill(proc)
     return proc.returncode
+
+
+def services_on_port(port: int) -> list[int]:
+    """Pids of the ``teleop`` services started for router ``port`` (their command lines name the endpoint)."""
+    out = subprocess.run(["pgrep", "-f", f"shared.cli .*127.0.0.1:{port}"], capture_output=True, text=True)
+    return [int(p) for p in out.stdout.split()]
