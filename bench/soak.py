@@ -8,6 +8,16 @@ the end it prints a table and writes ``docs/soak.md`` (``--out``), naming the ma
 
     .venv/bin/python bench/soak.py                 # 10 minutes
     .venv/bin/python bench/soak.py --minutes 2 --headless
+    .venv/bin/python bench/soak.py --from-raw /tmp/soak-XXXX.json   # the report again, from a run's JSON
+
+The measurements are written as JSON first (``--raw``, else a new temporary file, named at the end),
+then the report is built from them: a report that fails loses no run.
+
+Where each lost message was lost: the sites and the proxy publish, with their stats, the seqs that
+did not reach them (``shared/transport/seqgaps.py``); with the monitor's own logs of both streams,
+each seq an observer missed is put in one place (publisher, hop to the proxy, proxy, hop to the
+site, or the monitor only), and the seconds in which losses were seen are set against the sender's
+longest loop period then.
 
 What it reports: sequence gaps and reorders per stream (aim: zero on loopback), loop overruns of
 master and slave (from their stats), RSS at start / end and its slope after warm-up (aim: flat), CPU
@@ -22,10 +32,12 @@ import datetime
 import json
 import os
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -37,22 +49,24 @@ from teleop_lab.shared.cli import demo, supervisor  # noqa: E402
 from teleop_lab.shared.codec import DecodeError, peek_header  # noqa: E402
 from teleop_lab.shared.transport import live_metrics as live  # noqa: E402
 from teleop_lab.shared.transport.keys import Keys  # noqa: E402
+from teleop_lab.shared.transport.seqgaps import PATHS, PLACES, Log, SeqGaps, SeqRanges, attribute_paths  # noqa: E402
+from teleop_lab.shared.transport.zenoh_cli import LAB_DEFAULTS  # noqa: E402
 
 TICK = os.sysconf("SC_CLK_TCK")
 PAGE_KB = os.sysconf("SC_PAGE_SIZE") / 1024
 
 
-@dataclass
 class SeqWatch:
-    """Gaps and reorders of one stream, from the header's ``seq`` (a Zenoh callback, thread-safe
-    enough: one callback thread per subscriber)."""
+    """A monitor's log of one stream (a Zenoh callback: one callback thread per subscriber): every seq
+    it missed (:class:`SeqGaps`, unbounded here: the monitor keeps its whole log for the attribution),
+    reorders and what did not decode."""
 
-    received: int = 0
-    gaps: int = 0  # messages missing between two received ones
-    gap_events: int = 0
-    reordered: int = 0  # seq not above the previous one (duplicates included)
-    undecodable: int = 0
-    last: int | None = None
+    def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        self.log = SeqGaps(missed=SeqRanges(max_ranges=10**7))
+        self.undecodable = 0
 
     def __call__(self, sample) -> None:  # noqa: ANN001 - zenoh.Sample
         try:
@@ -60,14 +74,21 @@ class SeqWatch:
         except DecodeError:
             self.undecodable += 1
             return
-        self.received += 1
-        if self.last is not None:
-            if seq > self.last + 1:
-                self.gaps += seq - self.last - 1
-                self.gap_events += 1
-            elif seq <= self.last:
-                self.reordered += 1
-        self.last = seq if self.last is None or seq > self.last else self.last
+        self.log.see(seq)
+
+    def as_dict(self) -> dict[str, Any]:
+        """The whole log (never taken: the monitor keeps it all), for the measurements' JSON."""
+        return {"first": self.log.first, "last": self.log.last, "received": self.log.received,
+                "missing": self.log.missed.count, "backwards": self.log.backwards, "ranges": self.log.missed.ranges,
+                "unlisted": self.log.missed.unlisted, "undecodable": self.undecodable}
+
+    @property
+    def received(self) -> int:
+        return self.log.received
+
+    @property
+    def gaps(self) -> int:
+        return self.log.missed.count
 
 
 @dataclass
@@ -106,8 +127,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--headless", action="store_true", help="without the web UI")
     ap.add_argument("--port", type=int, default=0, help="router port (default: a free one)")
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "soak.md", help="report file (default: %(default)s)")
+    ap.add_argument("--cfg", metavar="KEY:VALUE", action="append", default=[],
+                    help="a Zenoh setting for every process of the demo, router included (repeatable), e.g. "
+                         "'transport/link/tx/queue/size/real_time:16'")
     ap.add_argument("--note", default="", help="a line added to the report (e.g. how loaded the machine was)")
+    ap.add_argument("--raw", type=Path, default=None,
+                    help="where to keep the measurements as JSON (default: a new file in the temporary folder)")
+    ap.add_argument("--from-raw", type=Path, default=None, metavar="FILE",
+                    help="do not run: build the report (--out) from the measurements of an earlier run")
     args = ap.parse_args(argv)
+    if args.from_raw is not None:
+        try:
+            raw = json.loads(args.from_raw.read_text())
+        except (OSError, ValueError) as exc:
+            print(f"soak: --from-raw {args.from_raw}: {exc}", file=sys.stderr)
+            return 2
+        return _write(raw, args.out)
 
     port = demo.pick_port(args.port or 7447)
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -117,8 +152,9 @@ def main(argv: list[str] | None = None) -> int:
     session = None
     load_start = os.getloadavg()
     try:
-        children.append(supervisor.spawn("router", ["--listen", endpoint]))
-        conn = ["-e", endpoint]
+        cfg = [a for c in args.cfg for a in ("--cfg", c)]
+        children.append(supervisor.spawn("router", ["--listen", endpoint, *cfg]))
+        conn = ["-e", endpoint, *cfg]
         children.append(supervisor.spawn("netem", [*conn, "--delay", str(args.delay)]))
         children += [supervisor.spawn(n, [*conn, "--scenario", args.scenario]) for n in ("slave", "master")]
         if not args.headless:
@@ -140,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
             return 1
         # Counting starts now: start-up (a slave holding until the first master message) is not soak.
         for w in watches.values():
-            w.received = w.gaps = w.gap_events = w.reordered = w.undecodable = 0
+            w.reset()
         t0, t_end = time.time(), time.time() + args.minutes * 60
         samples: dict[str, list[tuple[float, float, float]]] = {c.name: [] for c in children}
         print(f"soak: {args.minutes:g} min of {args.scenario}, netem {args.delay * 1e3:.0f} ms, on {endpoint}",
@@ -163,16 +199,30 @@ def main(argv: list[str] | None = None) -> int:
         t1 = time.time()
         for sub in subs:
             sub.undeclare()
-        load_end = os.getloadavg()
-        report = build_report(args, t1 - t0, watches, samples, stats, slave_kept, t0, load_start, load_end,
-                              [c.name for c in children if c.proc.poll() is not None])
+        series = live.slave_series(slave_kept.payloads)
+        raw = {"args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+               "ended": datetime.datetime.now().isoformat(timespec="seconds"), "machine": describe(),
+               "cores": os.cpu_count(), "span": t1 - t0, "t0": t0, "load_start": load_start,
+               "load_end": os.getloadavg(), "died": [c.name for c in children if c.proc.poll() is not None],
+               "stats": {n: stats.get(n) for n in ("master", "slave", "netem")}, "samples": samples,
+               "monitor": {k: w.as_dict() for k, w in watches.items()},
+               "tracking_nrmse": live.tracking(series)["tracking_nrmse"] if "t" in series else None}
     finally:
         if session is not None:
             session.close()
         supervisor.stop_all(children)
+    # Everything measured, first: a report that fails to build loses no 10-minute run (--from-raw).
+    raw_path = args.raw or Path(tempfile.mkstemp(prefix="soak-", suffix=".json")[1])
+    raw_path.write_text(json.dumps(raw))
+    print(f"soak: measurements in {raw_path} (rebuild the report: bench/soak.py --from-raw {raw_path})")
+    return _write(raw, args.out)
+
+
+def _write(raw: dict[str, Any], out: Path) -> int:
+    report = build_report(raw)
     print(report)
-    args.out.write_text(report)
-    print(f"soak: written {args.out}")
+    out.write_text(report)
+    print(f"soak: written {out}")
     return 0
 
 
@@ -188,36 +238,134 @@ def _rss_row(name: str, rows: list[tuple[float, float, float]], warmup: float, s
             f"{cpu_pct:.0f} |")
 
 
-def build_report(args: argparse.Namespace, span: float, watches: dict[str, SeqWatch],
-                 samples: dict[str, list], stats: live.StatsRecorder, kept: Decimated, t0: float,
-                 load_start: tuple, load_end: tuple, died: list[str]) -> str:
-    loops = {n: live.loop_summary([w for w in stats.get(n) if w["loop"]["t"] >= t0 + 1.0], skip=0)
+#: What each place of a loss means and what would remove it (``shared.transport.seqgaps.attribute``).
+REMEDY = {
+    "publisher": "no receiver got it, so the sender's session dropped it: control publishers use Zenoh's "
+                 "`CongestionControl.DROP`, which drops a sample when the transmission queue is still full "
+                 "after a short wait (the queue drains on Zenoh's own threads, which a starved host runs late). "
+                 "`BLOCK` would turn such a loss into a late tick; a cheaper service leaves the threads time",
+    "to proxy": "the monitor got it and the proxy did not: the hop to the proxy (a DROP sample on a full "
+                "egress queue of the router or the sender's link to the proxy) or the proxy's subscriber",
+    "proxy publisher": "the proxy got and kept it and nobody got it on the link stream: the proxy's own "
+                       "publisher (it uses `BLOCK`, so a loss here would be a fault)",
+    "to site": "the monitor got it on the link stream, the site did not: the hop from the proxy to the site "
+               "(a full egress queue: link samples are DROP on the later hops too) or the site's input queue "
+               "(a `RingChannel` of 4096)",
+    "monitor only": "only the monitor missed it: the observer's own loss (Python callbacks on a loaded host), "
+                    "not the system's",
+    "inconsistent": "a seq the site got that the proxy never had: a wrong log",
+}
+
+
+def stalls_at_losses(where: dict[str, dict[str, Any]], stats: dict[str, list[dict]], queue: int) -> list[str]:
+    """Per path with losses: the sender's longest loop period in the seconds around them, against its run.
+
+    A lost seq is found in the receiving site's stats window that listed it (the second its gap was
+    seen); the sender's windows ending from 2 s before to 0.5 s after that one are "around" it.
+    """
+    lines = []
+    for name, _direction, receiver, what in PATHS:
+        w = where[name]
+        lost = {s for p in PLACES if p not in ("monitor only", "proxy loss (configured)") for s in w["seqs"][p]}
+        if not lost:
+            continue
+        sender = "master" if receiver == "slave" else "slave"
+        seen_at = sorted({win["loop"]["t"] for win in stats.get(receiver, []) if "loop" in win
+                          for a, b in win.get("gaps", {}).get(what, {}).get("ranges", ())
+                          if any(a <= s <= b for s in lost)})
+        windows = [win["loop"] for win in stats.get(sender, []) if "loop" in win and win["loop"].get("ticks")]
+        windows = [lp for lp in windows if lp.get("max_ms") is not None]  # null: a window without periods
+        around = [lp["max_ms"] for lp in windows if any(t - 2.0 <= lp["t"] <= t + 0.5 for t in seen_at)]
+        if not around:
+            continue
+        median = float(np.median([lp["max_ms"] for lp in windows]))
+        lines.append(f"- {name}: the {len(lost)} lost messages were seen missing in {len(seen_at)} seconds of the "
+                     f"run; around them the {sender}'s longest loop period was {min(around):.1f}–{max(around):.1f} ms "
+                     f"(its median over the run's {len(windows)} seconds: {median:.1f} ms), against the "
+                     f"{queue} ms a real-time queue of {queue} batches holds at 1 kHz.")
+    return lines
+
+
+QUEUE_KEY = "transport/link/tx/queue/size/real_time"
+
+
+def queue_batches(cfg: list[str]) -> int:
+    """The real-time queue the run's sessions had: a ``--cfg`` for it, else the lab's default (batches;
+    one express message each, so milliseconds of a 1 kHz stream)."""
+    given = [c.partition(":")[2] for c in cfg if c.partition(":")[0] == QUEUE_KEY]
+    return int(given[-1]) if given else LAB_DEFAULTS[QUEUE_KEY]
+
+
+def loss_section(where: dict[str, dict[str, Any]], stats: dict[str, list[dict]] | None = None,
+                 queue: int = LAB_DEFAULTS[QUEUE_KEY]) -> list[str]:
+    """The table of where each lost message was lost, and a sentence per place that holds any."""
+    lines = ["## Where the lost messages were lost (per seq, from the services' own logs)", "",
+             "Each site and the proxy log the seqs that did not reach them (`gaps` and `input_seq`/`loss_seq` in "
+             "their stats); the monitor logs both streams on the router. Every seq that some observer missed, "
+             "within the span all of them watched, is put in one place (`shared/transport/seqgaps.py`).", "",
+             "| path | messages judged | lost at the site | " + " | ".join(PLACES) + " | unlisted |",
+             "|---|---|---|" + "---|" * len(PLACES) + "---|"]
+    for name, w in where.items():
+        lines.append(f"| {name} | {w['messages']} | {w['lost']} | "
+                     + " | ".join(str(w["places"][p]) for p in PLACES) + f" | {w['unlisted']} |")
+    lost = sum(w["lost"] for w in where.values())
+    judged = sum(w["messages"] for w in where.values())
+    lines.append("")
+    if judged == 0:
+        lines.append("No span was watched by every observer: nothing is judged.")
+    elif lost == 0:
+        lines.append(f"Nothing was lost: 0 of {judged} messages missed at the receiving sites beyond the proxy's "
+                     "configured loss (criterion: 0).")
+    else:
+        lines.append(f"{lost} of {judged} messages ({lost / judged:.3%}) did not reach the receiving site "
+                     "(criterion for nothing lost: 0). By place:")
+    for place in PLACES:
+        n = sum(w["places"][place] for w in where.values())
+        if n and place in REMEDY:
+            lines.append(f"- **{place}** ({n}): {REMEDY[place]}.")
+    if stats is not None and lost:
+        lines += ["", "When (from the services' loop stats):", *stalls_at_losses(where, stats, queue)]
+    return lines + [""]
+
+
+def build_report(raw: dict[str, Any]) -> str:
+    """The report of one run, from its measurements (what :func:`main` keeps as JSON)."""
+    args, stats, t0, span = raw["args"], raw["stats"], raw["t0"], raw["span"]
+    monitor = raw["monitor"]
+    loops = {n: live.loop_summary([w for w in stats.get(n, []) if w["loop"]["t"] >= t0 + 1.0], skip=0)
              for n in ("master", "slave")}
-    series = live.slave_series(kept.payloads)
-    track = live.tracking(series) if "t" in series else {"tracking_nrmse": float("nan")}
-    ages = [w for w in stats.get("netem") if w["t"] >= t0 + 1.0]
+    ages = [w for w in stats.get("netem", []) if w["t"] >= t0 + 1.0]
     age = {d: live.age_summary(ages, d, skip=0) for d in ("master/state", "slave/state")}
+    track = raw["tracking_nrmse"] if raw["tracking_nrmse"] is not None else float("nan")
     lines = [
         "# Soak benchmark (`bench/soak.py`)",
         "",
-        f"{datetime.datetime.now().isoformat(timespec='seconds')}: {span / 60:.1f} min of `{args.scenario}` as "
-        f"`teleop demo` runs it ({'headless' if args.headless else 'with the web UI'}), netem "
-        f"{args.delay * 1e3:.0f} ms, on {describe()}.",
-        f"Load average (1 min) {load_start[0]:.1f} at the start, {load_end[0]:.1f} at the end, on "
-        f"{os.cpu_count()} cores.",
+        f"{raw['ended']}: {span / 60:.1f} min of `{args['scenario']}` as `teleop demo` runs it "
+        f"({'headless' if args['headless'] else 'with the web UI'}), netem {args['delay'] * 1e3:.0f} ms, on "
+        f"{raw['machine']}.",
+        f"Load average (1 min) {raw['load_start'][0]:.1f} at the start, {raw['load_end'][0]:.1f} at the end, on "
+        f"{raw['cores']} cores.",
     ]
-    if args.note:
-        lines += ["", f"**Note:** {args.note}"]
-    if died:
-        lines += ["", f"**Exited during the run:** {', '.join(died)}"]
+    if args["cfg"]:
+        lines += ["", "Zenoh settings given to every process: " + ", ".join(f"`{c}`" for c in args["cfg"]) + "."]
+    if args["note"]:
+        lines += ["", f"**Note:** {args['note']}"]
+    if raw["died"]:
+        lines += ["", f"**Exited during the run:** {', '.join(raw['died'])}"]
     lines += ["", "## Sequence gaps (seen by a monitor session on the router)", "",
               "| stream | received | missing (gaps) | gap events | reordered/dup | undecodable |",
               "|---|---|---|---|---|---|"]
-    for k, w in watches.items():
-        lines.append(f"| `{k}` | {w.received} | {w.gaps} | {w.gap_events} | {w.reordered} | {w.undecodable} |")
+    for k, w in monitor.items():
+        lines.append(f"| `{k}` | {w['received']} | {w['missing']} | {len(w['ranges'])} | {w['backwards']} | "
+                     f"{w['undecodable']} |")
     lines += ["", "A gap on `master/state` or `slave/state` is lost between the service and the monitor (or "
               "at the monitor: `seq` goes up by one per executed tick, so a late tick is no gap); on the `link/` "
-              "streams it adds what netem's republishing lost.", "",
+              "streams it adds what netem's republishing lost.", ""]
+    prefix = Keys().prefix
+    monitors = {d: (Log.of([monitor[f"{prefix}/{d}"]]), Log.of([monitor[f"{prefix}/link/{d}"]]))
+                for d in ("master/state", "slave/state")}
+    lines += loss_section(attribute_paths(stats, monitors), stats, queue_batches(args["cfg"]))
+    lines += [
               "## Loops (the services' own stats, pooled over the run)", "",
               "| service | rate (Hz) | period p50 (ms) | p99 median (ms) | p99 worst (ms) | overruns |",
               "|---|---|---|---|---|---|"]
@@ -225,15 +373,16 @@ def build_report(args: argparse.Namespace, span: float, watches: dict[str, SeqWa
         if lp.get("windows"):
             lines.append(f"| {n} | {lp['rate_hz']:.1f} | {lp['p50_ms']:.3f} | {lp['p99_ms']:.2f} | "
                          f"{lp['p99_worst_ms']:.1f} | {lp['overrun_rate']:.2%} |")
-    lines += ["", f"Tracking NRMSE over the run (every 10th slave message): {track['tracking_nrmse']:.4f}; "
+    lines += ["", f"Tracking NRMSE over the run (every 10th slave message): {track:.4f}; "
               f"netem age p50 master→slave {age['master/state'].get('p50_ms', float('nan')):.2f} ms, "
               f"worst p99 {age['master/state'].get('p99_ms', float('nan')):.1f} ms.", "",
-              f"## Memory and CPU (sampled every {args.interval:g} s from /proc)", "",
+              f"## Memory and CPU (sampled every {args['interval']:g} s from /proc)", "",
               "| process | RSS after warm-up (MB) | RSS at end (MB) | RSS slope (MB/min) | CPU (% of a core) |",
               "|---|---|---|---|---|"]
-    lines += [_rss_row(n, rows, args.warmup, span) for n, rows in samples.items()]
-    lines += ["", f"RSS slope: a least-squares line through the samples after {args.warmup:g} s of warm-up. "
-              "Raw figures: " + json.dumps({k: {"gaps": w.gaps, "received": w.received} for k, w in watches.items()}),
+    lines += [_rss_row(n, rows, args["warmup"], span) for n, rows in raw["samples"].items()]
+    lines += ["", f"RSS slope: a least-squares line through the samples after {args['warmup']:g} s of warm-up. "
+              "Raw figures: " + json.dumps({k: {"gaps": w["missing"], "received": w["received"]}
+                                           for k, w in monitor.items()}),
               ""]
     return "\n".join(lines)
 

@@ -36,6 +36,7 @@ from teleop_lab.shared.transport.keys import Keys
 from teleop_lab.shared.transport.lockstep import add_clock_argument, clock_from
 from teleop_lab.shared.transport.publish import declare_control_publisher
 from teleop_lab.shared.transport.rtloop import ms_summary
+from teleop_lab.shared.transport.seqgaps import SeqGaps, SeqRanges
 from teleop_lab.shared.transport.zenoh_cli import (
     add_zenoh_arguments,
     config_from_args,
@@ -78,6 +79,9 @@ class Direction:
         self._wake_late: list[float] = []
         self._put: list[float] = []
         self.undecodable = 0
+        # The seqs that reached the proxy and those its configured loss dropped (under _cond): what
+        # a soak needs to say where a message the other site missed was lost (shared.transport.seqgaps).
+        self.input_seq, self.loss_seq = SeqGaps(), SeqRanges()
         self._releasing = False  # a thread is publishing popped items: others must wait (order)
         self._pub = declare_control_publisher(session, dst, block=True)
         self._sub = session.declare_subscriber(src, self._on_sample)
@@ -85,8 +89,16 @@ class Direction:
     def _on_sample(self, sample: zenoh.Sample) -> None:
         payload = sample.payload.to_bytes()
         now = time.monotonic()
+        try:
+            seq: int | None = peek_header(payload).seq
+        except DecodeError:
+            seq = None  # forwarded all the same: the proxy judges delay, not content
         with self._cond:
+            if seq is not None:
+                self.input_seq.see(seq)
             if not self.line.push(now, payload):
+                if seq is not None:
+                    self.loss_seq.add(seq)
                 return
             # Due at once (T = 0) with nothing held or in flight: forward from this callback, saving
             # the hand-off to the release thread (about 1 ms). Anything else keeps to the thread,
@@ -166,7 +178,8 @@ class Direction:
         with self._cond:
             c = self.line.counts
             counts = {"received": c.received, "released": c.released, "dropped": c.dropped, "held": c.held}
-        return {**counts, "undecodable": undecodable, "window_released": len(holds),
+            seqs = {"input_seq": self.input_seq.take(), "loss_seq": self.loss_seq.take()}
+        return {**counts, **seqs, "undecodable": undecodable, "window_released": len(holds),
                 "hold_ms": ms_summary(holds), "age_ms": ms_summary(ages), "wake_late_ms": ms_summary(late),
                 "release_ms": ms_summary(put)}
 
@@ -187,7 +200,8 @@ class Netem:
                 "slave/state": Direction(session, k.slave_state, k.link_slave_state, direction(params, "up")),
             }
         self.clock: ProxyClock | None = None
-        self._stats_pub = session.declare_publisher(k.stats("netem"))
+        # BLOCK: the stats carry the seqs that reached the proxy and those it dropped (as a site's do).
+        self._stats_pub = session.declare_publisher(k.stats("netem"), congestion_control=zenoh.CongestionControl.BLOCK)
         self.drops = DropCounter("netem", logger=log)
         self._put_sub = session.declare_subscriber(k.netem_config, self._on_put)
         self._queryable = session.declare_queryable(k.netem_config, self._on_query)

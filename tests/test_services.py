@@ -27,6 +27,7 @@ from teleop_lab.shared.messages import SCHEMA_VERSION, MasterState, OperatorComm
 from teleop_lab.shared.scenario import load
 from teleop_lab.shared.transport import live_metrics as live
 from teleop_lab.shared.transport.publish import declare_control_publisher
+from teleop_lab.shared.transport.seqgaps import attribute_paths
 from tests.harness.net import free_port, wait_for
 from tests.harness.procs import ROOT, services_on_port
 from tests.harness.stack import DELAY, SCENARIO, K, Stack, peak
@@ -114,6 +115,23 @@ def test_realtime_delay_is_a_floor_and_nothing_is_lost(stack: Callable[..., Stac
     # Whatever the host: never early, and the proxy dropped nothing it was not told to.
     assert len(ages) >= 500 and min(ages) >= DELAY
     assert netem["dropped"] == 0 and netem["received"] == netem["released"] + netem["held"]
+
+
+def test_realtime_losses_are_placed_seq_by_seq(stack: Callable[..., Stack]) -> None:
+    """With a configured loss of 5 %, the sites' and the proxy's logs put each missing seq in one place:
+    every seq the proxy's loss drew is missing at the other site, and none is called a contradiction."""
+    s = stack(clock="realtime", netem_args=("--loss", "0.05"))
+
+    def judged() -> dict[str, dict]:
+        return attribute_paths({n: s.stats.get(n) for n in ("master", "slave", "netem")})
+
+    # Until both paths have 2000 messages in the span every log covers, however slow the host.
+    wait_for(lambda: min(w["messages"] for w in judged().values()) >= 2000, 180.0)
+    for path, w in judged().items():
+        configured = w["places"]["proxy loss (configured)"]
+        assert w["places"]["inconsistent"] == 0 and w["unlisted"] == 0, (path, w)
+        # The draws are the seeded DelayLine's: 5 % of ~2000, far from both bounds.
+        assert 0.02 * w["messages"] < configured < 0.09 * w["messages"], (path, w)
 
 
 NAN2 = [math.nan, 0.0]

@@ -41,6 +41,7 @@ from teleop_lab.shared.transport.publish import (
 )
 from teleop_lab.shared.transport.rtloop import LoopStats, RtLoop, percentiles
 from teleop_lab.shared.transport.service import SimClock
+from teleop_lab.shared.transport.zenoh_cli import LAB_DEFAULTS
 from tests.harness.net import free_endpoint, wait_for, zconf
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -85,6 +86,17 @@ def test_config_from_args(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> No
     assert "127.0.0.1:0" in c.get_json("listen/endpoints")
     with pytest.raises(ValueError, match="KEY:VALUE"):
         zconf("--cfg", "novalue")
+
+
+def test_lab_defaults_apply_unless_the_user_sets_the_key(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("ZENOH_CONFIG", raising=False)
+    key = "transport/link/tx/queue/size/real_time"
+    assert LAB_DEFAULTS[key] == 16 and zenoh.Config().get_json(key) == "2"  # the change is ours, not Zenoh's
+    assert zconf().get_json(key) == "16"
+    assert zconf("--cfg", f"{key}:4").get_json(key) == "4"
+    file = tmp_path / "z.json5"
+    file.write_text("{ transport: { link: { tx: { queue: { size: { real_time: 8 } } } } } }")
+    assert zconf("-c", str(file)).get_json(key) == "8"
 
 
 def test_codec_roundtrip_numpy_and_header() -> None:

@@ -13,9 +13,10 @@ import math
 import numpy as np
 import pytest
 import viser
+from PIL import Image
 
 from teleop_lab.web import framing
-from teleop_lab.web.export import plots_csv, readout
+from teleop_lab.web.export import VIEW_BACKGROUND, plots_csv, readout, view_png
 from teleop_lab.web.plots import LivePlot, PlotSpec
 from teleop_lab.web.status import Delays, loss_verdict, overrun_verdict, verdict
 from tests.harness.net import free_port
@@ -114,3 +115,19 @@ def test_framing_keeps_every_point_and_its_pixels_inside(size: tuple[int, int]) 
     assert min(gaps) < 1.0, gaps
     # Centred: the drawing's free space left and right (or top and bottom) agree within a few pixels.
     assert abs(gaps[0] - gaps[2]) < 4.0 or abs(gaps[1] - gaps[3]) < 4.0, gaps
+
+
+def test_view_png_puts_the_render_on_the_page_background() -> None:
+    rgba = np.zeros((40, 60, 4), np.uint8)  # a browser's render: transparent where nothing was drawn
+    rgba[10:20, 5:25] = (45, 110, 220, 255)
+    rgba[30:35, 40:50] = (0, 0, 0, 128)  # half-transparent: blended with the background
+    img = np.asarray(Image.open(io.BytesIO(view_png(rgba))).convert("RGB"), int)
+    assert img.shape == (40, 60, 3)
+    assert tuple(img[0, 0]) == VIEW_BACKGROUND and tuple(img[15, 10]) == (45, 110, 220)
+    assert all(abs(v - 127) <= 1 for v in img[32, 45])
+    rgb = np.full((8, 9, 3), 7, np.uint8)
+    assert np.array_equal(np.asarray(Image.open(io.BytesIO(view_png(rgb)))), rgb)
+    for bad in (np.zeros((4, 4), np.uint8), np.zeros((4, 4, 2), np.uint8), np.zeros((4, 4, 4)),
+                np.zeros((0, 4, 4), np.uint8)):
+        with pytest.raises(ValueError, match="not an RGB"):
+            view_png(bad)

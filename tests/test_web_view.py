@@ -11,6 +11,8 @@ page frames the scene for it (web.framing). The test then reads, in the page:
   differ. A label cut by the canvas edge has pixels on that edge; a label out of view, none.
 
 Each must lie inside the canvas (the part of the window between the two panels), not on its edge.
+Then *Save view (PNG)*, clicked in the page, must download the view the canvas shows: the same
+size and pixels (but for the page's notifications and orientation widget), the labels' text in it.
 """
 
 from __future__ import annotations
@@ -60,6 +62,11 @@ JS_BOX = """
   return b;
 }
 """
+# The page's notifications (e.g. "Software WebGL rendering detected"): HTML laid over the canvas.
+JS_OVERLAYS = """() => [...document.querySelectorAll('[class*="Notification-root"]')].map((e) => {
+  const r = e.getBoundingClientRect(); return [r.left, r.top, r.right, r.bottom]; })"""
+# The orientation widget viser draws in the canvas's bottom-left corner (not part of a render).
+ORIENTATION_PX = 90
 JS_CANVAS = """() => { const r = window.__viserMutable.canvas.getBoundingClientRect();
   return [r.left, r.top, r.right, r.bottom]; }"""
 
@@ -145,7 +152,7 @@ def test_view_frames_both_robots_labels_and_wall(page_app, viewport: tuple[int, 
     with sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=executable, args=FLAGS, headless=True)
         try:
-            page = browser.new_page(viewport={"width": width, "height": height})
+            page = browser.new_page(viewport={"width": width, "height": height}, accept_downloads=True)
             page.set_default_timeout(300_000)  # generous: the machine is shared
             page.goto(url)
             page.wait_for_function(
@@ -166,6 +173,15 @@ def test_view_frames_both_robots_labels_and_wall(page_app, viewport: tuple[int, 
             for name, label in (("master label", app.master_label), ("slave label", app.slave_label)):
                 x0, y0, x1, y1 = _label_box(page, clip, label)
                 boxes[name] = [left + x0, top + y0, left + x1, top + y1]
+            shot = _settled(page, clip)
+            overlays = [[v - o for v, o in zip(box, (left, top, left, top), strict=True)]
+                        for box in page.evaluate(JS_OVERLAYS)]
+            with page.expect_download(timeout=300_000) as info:
+                page.get_by_role("button", name="Save view (PNG)").click(force=True)
+            saved = np.asarray(Image.open(info.value.path()).convert("RGB"), int)
+            Image.fromarray(saved.astype(np.uint8)).save(artifacts / f"web-view-saved-{width}x{height}.png")
+            Image.fromarray(shot.astype(np.uint8)).save(artifacts / f"web-view-canvas-{width}x{height}.png")
+            assert info.value.suggested_filename.startswith("teleop-view-")
         finally:
             browser.close()
     step(f"{width}x{height}: canvas {[round(v) for v in (left, top, right, bottom)]}, "
@@ -177,8 +193,71 @@ def test_view_frames_both_robots_labels_and_wall(page_app, viewport: tuple[int, 
         assert left + 2 <= x0 and x1 <= right - 2 and top + 2 <= y0 and y1 <= bottom - 2, \
             f"{width}x{height}: the {name} {[round(v) for v in box]} is not inside the canvas " \
             f"{[round(v) for v in (left, top, right, bottom)]}"
+    _check_saved_view(saved, shot, [(boxes[n][0] - left, boxes[n][1] - top, boxes[n][2] - left, boxes[n][3] - top)
+                                    for n in ("master label", "slave label")], overlays, f"{width}x{height}")
     # Side by side as the page says: the master left of the slave, and the labels readable: the
     # master's ends before the slave's begins (overlapping labels are both in view, and unreadable).
     assert boxes["master"][2] < boxes["slave"][0]
     assert boxes["master label"][2] < boxes["slave label"][0], \
         f"{width}x{height}: the labels overlap: {boxes['master label']} and {boxes['slave label']}"
+
+
+def _check_saved_view(saved: np.ndarray, shot: np.ndarray, labels: list[tuple[float, ...]],
+                      overlays: list[list[float]], what: str) -> None:
+    """The PNG the page sent is the view the browser shows: the same size, the same pixels (the scene
+    is still: the test ticks the page) but for what the page lays over the view (``overlays``: its
+    notifications; and the orientation widget in the bottom-left corner, which is not the scene), and
+    the labels' text where the browser draws them."""
+    assert abs(saved.shape[0] - shot.shape[0]) <= 1 and abs(saved.shape[1] - shot.shape[1]) <= 1, \
+        f"{what}: saved view {saved.shape[:2]} is not the canvas {shot.shape[:2]}"
+    h, w = min(saved.shape[0], shot.shape[0]), min(saved.shape[1], shot.shape[1])
+    saved, shot = saved[:h, :w], shot[:h, :w]
+    for x0, y0, x1, y1 in labels:
+        dark = (saved[int(y0):int(y1) + 1, int(x0):int(x1) + 1].sum(axis=2) < 300).sum()
+        assert dark >= 30, f"{what}: no label text in the saved view at {[round(v) for v in (x0, y0, x1, y1)]}"
+    scene = np.ones((h, w), bool)
+    scene[h - ORIENTATION_PX:, :ORIENTATION_PX] = False
+    for x0, y0, x1, y1 in overlays:
+        scene[max(0, int(y0) - 2):max(0, int(y1) + 3), max(0, int(x0) - 2):max(0, int(x1) + 3)] = False
+    share = (np.abs(saved - shot).sum(axis=2) > 60)[scene].mean()
+    assert share <= 0.002, f"{what}: {share:.2%} of the saved view's scene pixels differ from the page's"
+    step(f"{what}: the saved view differs from the page's canvas in {share:.3%} of its scene pixels")
+
+
+def test_a_clock_jump_back_clears_the_plots(page_app, web_sessions) -> None:  # noqa: ANN001
+    """A replay that wraps (``--loop``) or is sought sends a clock that jumps back: the page starts its
+    plots afresh instead of joining two moments of the run on one time axis. Paused clocks, and the
+    test ticking the page with its own times, so nothing depends on how fast the host is."""
+    _, app = page_app
+    _, test_s = web_sessions
+    keys = Keys("viewtest")
+    z2 = [0.0, 0.0]
+    now = time.time()
+
+    def step_replay(seq: int, t: float) -> None:
+        nonlocal now
+        q = [0.1 * t, -0.05 * t]
+        test_s.put(keys.master_state, encode(MasterState(seq=seq, t_send=now, q=q, dq=z2, ddq=z2, tau_h=z2,
+                                                         tau_f=z2, f_h=z2, f_e_echo=z2)))
+        test_s.put(keys.slave_state, encode(SlaveState(seq=seq, t_send=now, q=q, f_e=z2, q_ref=q, dq_hat=z2,
+                                                       ddq_hat=z2, dq_fd=z2, u=z2, I_e=z2, Omega=z2)))
+        test_s.put(keys.replay_clock, json.dumps({"t": t, "duration": 2.0, "playing": False, "speed": 1.0,
+                                                  "file": "run.mcap"}))
+        # The clock is put last on the same session: once it is there, so are the states.
+        wait_for(lambda: (c := app.bus.replay_clock()) is not None and c[1].get("t") == t, 30.0,
+                 f"the clock at {t} s", step=0.02)
+        now += 0.1
+        app.tick(now)
+
+    for i, t in enumerate(np.arange(1.0, 1.95, 0.1)):  # 0.1 s apart: paused steps, not jumps
+        step_replay(100 + i, round(float(t), 1))
+    before = app.pos_plots[0].shown()
+    # At least the ten steps (the fixture's own ticks may have drawn a sample or two before them).
+    assert app.replay.active and app.replay.jumps == 0 and before is not None and len(before[0]) >= 10
+    step_replay(200, 0.0)  # the wrap: back to the start
+    assert app.replay.jumps == 1
+    step_replay(201, 0.1)
+    after = app.pos_plots[0].shown()
+    # Only what came after the jump: two samples (a plot draws from two), 0.1 s apart.
+    assert after is not None and len(after[0]) == 2 and np.allclose(after[0], [-0.1, 0.0])
+    assert all(p.shown() is not None and len(p.shown()[0]) == 2 for p in app.plots)

@@ -37,7 +37,7 @@ from teleop_lab.web import framing
 from teleop_lab.web import scene as sc
 from teleop_lab.web.actions import OBSERVERS, PRESETS, Actions, Notice, Task, format_netem
 from teleop_lab.web.bus import Bus
-from teleop_lab.web.export import plots_csv, readout
+from teleop_lab.web.export import plots_csv, readout, view_png
 from teleop_lab.web.plots import LivePlot, PlotSpec
 from teleop_lab.web.record import WebRecorder
 from teleop_lab.web.replay import ReplayPanel
@@ -82,8 +82,9 @@ HOW = """\
   play/pause and speed; the live-only controls are hidden meanwhile.
 - Plots (right): the last 10 s. Position: master now, slave, master delayed (what the slave
   tracks, dash-dotted). Velocity: true, observer estimate, finite difference. Force: contact vs
-  reflected. Above them: the tracking error and the delay each way, *Pause plots*, and *Export
-  plots (CSV)* (a download to this browser). *Download recording* (Run) sends the last record.
+  reflected. Above them: the tracking error and the delay each way, *Pause plots*, *Export
+  plots (CSV)* and *Save view (PNG)* (the 3-D view as this browser shows it, labels included),
+  each a download to this browser. *Download recording* (Run) sends the last record.
 """
 
 MASTER_HEX, DELAYED_HEX, SLAVE_HEX = "#2d6edc", "#8a8a8a", "#eb781e"
@@ -95,6 +96,8 @@ MASTER_HEX, DELAYED_HEX, SLAVE_HEX = "#2d6edc", "#8a8a8a", "#eb781e"
 # between the panels (tests/test_web_view.py checks that they stand apart).
 LABEL_CHARS = {"master": 28, "slave": 33}
 LABEL_CHAR_PX, LABEL_HEIGHT_PX = 7.0, 20.0
+# How long "Save view (PNG)" waits for the browser's render (software WebGL on a busy host is slow).
+RENDER_TIMEOUT_S = 30.0
 # The slave reports an applied or refused setting in its stats (once a second): wait this long.
 CONFIRM_S = 5.0
 
@@ -349,6 +352,8 @@ class WebApp:
             self.pause.on_click(lambda e: self._toggle_pause())
             self.csv_button = g.add_button("Export plots (CSV)", icon=viser.Icon.DOWNLOAD)
             self.csv_button.on_click(self._on_csv)
+            self.png_button = g.add_button("Save view (PNG)", icon=viser.Icon.PHOTO)
+            self.png_button.on_click(self._on_png)
             # The reference last, so uPlot draws it on top of the slave's trace, dash-dotted.
             self.pos_plots = [LivePlot(self.server, PlotSpec(
                 f"Position, {joint} {j + 1}", "rad", ("master now", "slave", "master delayed (q_ref)"),
@@ -467,6 +472,29 @@ class WebApp:
         if event.client is not None:
             event.client.send_file_download(name, text.encode(), save_immediately=True)
         self._show(Notice(True, f"sent {name}: {rows} samples of {len(self.plots)} plots"), event.client)
+
+    def _on_png(self, event: viser.GuiEvent) -> None:
+        # The browser renders its camera (wherever the user orbited it) at its canvas size: the view
+        # as shown, labels included (they are WebGL text), without the page's HTML over it (its
+        # notifications) and the orientation widget. tests/test_web_view.py compares it with the canvas.
+        client = event.client
+        if client is None:
+            return
+        camera = client.camera
+        w, h = camera.image_width, camera.image_height
+        if w < 2 or h < 2:
+            self._show(Notice(False, "this browser has not reported its view yet; try again"), client)
+            return
+        try:
+            rgba = client.get_render(h, w, wxyz=camera.wxyz, position=camera.position, fov=camera.fov,
+                                     transport_format="png", timeout=RENDER_TIMEOUT_S)
+        except TimeoutError:
+            self._show(Notice(False, f"the browser did not send its view within {RENDER_TIMEOUT_S:g} s"), client)
+            return
+        png = view_png(rgba)
+        name = time.strftime("teleop-view-%Y%m%d-%H%M%S.png")
+        client.send_file_download(name, png, save_immediately=True)
+        self._show(Notice(True, f"sent {name}: the 3-D view, {w}×{h} px"), client)
 
     def _on_download(self, event: viser.GuiEvent) -> None:
         # To this browser, not the server's disk: through an SSH tunnel that is the user's machine.

@@ -1,4 +1,4 @@
-"""Data out of the page: the live plots as CSV, and the live readout of tracking error and delay.
+"""Data out of the page: the live plots as CSV, the 3-D view as PNG, and the live readout.
 
 Files reach the browser through viser's file transfer (``ClientHandle.send_file_download``), so a
 page opened through an SSH tunnel gets them on the user's machine, not on the server's disk.
@@ -10,6 +10,7 @@ import io
 import math
 
 import numpy as np
+from PIL import Image
 
 from teleop_lab.shared.messages import SlaveState
 from teleop_lab.web.plots import LivePlot
@@ -78,3 +79,27 @@ def readout(slave: SlaveState | None, d: Delays) -> str:
             f"j{j + 1} **{v * 1e3:+.1f} mrad**" for j, v in enumerate(e))
     return (f"{err} · delay master → slave **{ms(d.proxy_down, 0)}**, "
             f"slave → master **{ms(d.proxy_up, 0)}**")
+
+
+#: The page's background behind the 3-D view (viser's light theme), under the render's transparent pixels.
+VIEW_BACKGROUND = (255, 255, 255)
+
+
+def view_png(rgba: np.ndarray) -> bytes:
+    """The browser's render of the 3-D view as a PNG, on the page's background.
+
+    Args:
+        rgba: The render, ``(height, width, 3 or 4)`` uint8 (transparent where nothing was drawn).
+
+    Raises:
+        ValueError: ``rgba`` is not an image.
+    """
+    a = np.asarray(rgba)
+    if a.dtype != np.uint8 or a.ndim != 3 or a.shape[2] not in (3, 4) or min(a.shape[:2]) < 1:
+        raise ValueError(f"not an RGB(A) image: {a.dtype} {a.shape}")
+    img = Image.new("RGB", (a.shape[1], a.shape[0]), VIEW_BACKGROUND)
+    src = Image.fromarray(a, "RGBA" if a.shape[2] == 4 else "RGB")
+    img.paste(src, (0, 0), src if a.shape[2] == 4 else None)
+    out = io.BytesIO()
+    img.save(out, format="PNG")
+    return out.getvalue()

@@ -26,6 +26,7 @@ from teleop_lab.shared.transport.keys import Keys
 from teleop_lab.shared.transport.lockstep import SiteClock, add_clock_argument, clock_from
 from teleop_lab.shared.transport.publish import PayloadQueue, TickQueue, declare_control_publisher
 from teleop_lab.shared.transport.rtloop import LoopStats, RtLoop, StatsWindow
+from teleop_lab.shared.transport.seqgaps import SeqGaps
 from teleop_lab.shared.transport.zenoh_cli import (
     add_zenoh_arguments,
     config_from_args,
@@ -52,6 +53,8 @@ class ServiceContext:
     info: dict[str, Any] = field(default_factory=dict)
     #: The log of the run-time settings the site applied.
     applied: AppliedLog = field(default_factory=lambda: AppliedLog(log))
+    #: Per input stream (``feed``'s ``what``), the seqs that did not arrive: published with the stats.
+    gaps: dict[str, SeqGaps] = field(default_factory=dict)
 
     def local_time(self, monotonic: float) -> float:
         """Seconds since the service started: the site's clock (never compared across hosts)."""
@@ -115,15 +118,18 @@ def feed(ctx: ServiceContext, inputs: list[tuple[float, bytes]], decode: Callabl
     """Decode every ``(site_arrival_time, payload)`` and hand it to ``accept(arrival_time, msg)``.
 
     What does not decode is dropped and counted by reason; what ``accept`` refuses (stale or
-    repeated) is counted as ``<what>_stale``; the rest as ``<what>_accepted``.
+    repeated) is counted as ``<what>_stale``; the rest as ``<what>_accepted``. Every decoded seq goes
+    to ``ctx.gaps[what]``, which logs the ones that never came.
     """
     counters = ctx.counters
+    gaps = ctx.gaps.get(what) or ctx.gaps.setdefault(what, SeqGaps())
     for arrived, payload in inputs:
         try:
             msg = decode(payload)
         except DecodeError as exc:
             ctx.drops.drop(exc.kind, f"{what}: {exc}")
             continue
+        gaps.see(msg.seq)
         key = f"{what}_accepted" if accept(arrived, msg) else f"{what}_stale"
         counters[key] = counters.get(key, 0) + 1
 
@@ -257,7 +263,10 @@ def run_service(name: str, args: argparse.Namespace, setup: Callable[[ServiceCon
         pub = declare_control_publisher(session, adapter.output_key, block=clock_kind == "lockstep")
         eval_pub = (declare_control_publisher(session, adapter.evaluation_key, block=clock_kind == "lockstep")
                     if adapter.evaluation_key else None)
-        stats_pub = session.declare_publisher(keys.stats(name), encoding=zenoh.Encoding.APPLICATION_JSON)
+        # BLOCK: once a second, and the stats carry the seqs that did not arrive (``gaps``): a lost
+        # window would hide a loss from whoever attributes them (bench/soak.py).
+        stats_pub = session.declare_publisher(keys.stats(name), encoding=zenoh.Encoding.APPLICATION_JSON,
+                                              congestion_control=zenoh.CongestionControl.BLOCK)
         encode_json = msgspec.json.Encoder().encode
         window = StatsWindow(scenario.dt, name)
 
@@ -265,7 +274,7 @@ def run_service(name: str, args: argparse.Namespace, setup: Callable[[ServiceCon
             ctx.drops.flush()
             ctx.applied.flush()
             stats_pub.put(encode_json({"loop": stats, "drops": ctx.drops.totals, "counters": ctx.counters,
-                                       "info": ctx.info}))
+                                       "info": ctx.info, "gaps": {k: g.take() for k, g in ctx.gaps.items()}}))
 
         log.info("%s: loading the compiled site step (the first run on a machine compiles it, about 2 min)", name)
         seconds, compiled = warm_up()

@@ -95,6 +95,17 @@ def _config_source(args: argparse.Namespace) -> str:
     return " ".join(p for p in parts if p) or "defaults"
 
 
+#: Where this lab's sessions differ from Zenoh's defaults; a ``--config`` file, ``ZENOH_CONFIG`` or
+#: ``--cfg`` that sets the key keeps its value (a file that sets Zenoh's own default gets ours).
+#:
+#: ``real_time`` queue, 16 batches (Zenoh's maximum) instead of 2: a 1 kHz stream's messages are
+#: express, one batch each, so 2 batches hold 2 ms. A process the host did not run for longer (a
+#: starved 2-core machine) dropped the next samples on every link at once: 71 of the 83 messages
+#: lost in a 1-minute soak (``bench/soak.py``) were lost so. With 16 (16 ms) that soak lost 0; the
+#: memory is 16 × the batch size (64 KiB) per link.
+LAB_DEFAULTS = {"transport/link/tx/queue/size/real_time": 16}
+
+
 def _config_from_args(args: argparse.Namespace) -> zenoh.Config:
     if args.config:
         refuse_template(args.config, f"--config {args.config}")
@@ -104,6 +115,10 @@ def _config_from_args(args: argparse.Namespace) -> zenoh.Config:
         conf = zenoh.Config.from_env()
     else:
         conf = zenoh.Config()
+    zenoh_default = zenoh.Config()
+    for key, value in LAB_DEFAULTS.items():
+        if conf.get_json(key) == zenoh_default.get_json(key):
+            conf.insert_json5(key, json.dumps(value))
     # A config file's mode wins over the program's default: a secured client configuration must not
     # silently become a peer (peers link directly, around the router's access control).
     from_file = bool(args.config or os.environ.get("ZENOH_CONFIG"))
