@@ -30,6 +30,7 @@ from teleop_lab.shared.record.mcap_writer import RecordWriter
 from teleop_lab.shared.record.report import write_report
 from teleop_lab.shared.record.schema import codec_for, struct_schema, struct_to_json
 from teleop_lab.shared.scenario import load
+from teleop_lab.shared.transport.player import default_topics, events_of
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -219,6 +220,14 @@ def test_lockstep_record_holds_every_message_of_the_experiments_record(tmp_path:
         assert [m.sequence for m in live.messages[topic]] == list(range(1250)), topic
     stats = json.loads(live.messages["/record/stats"][-1].data)
     assert stats["overflow"] == 0 and stats["undecodable"] == 0 and stats["queued"] == 0
+    # Replayed, it lasts the run's 1.5 s: its states are on step time, the services' stats (recorded
+    # too) on the wall clock, so only the states play (on one axis the replay lasted ~1.8e9 s).
+    assert any(t.endswith("/stats") and not t.startswith("/record/") for t in live.topics())
+    topics = default_topics(live)
+    assert set(topics) == {"/master/state", "/slave/state", "/slave/truth", "/link/master/state",
+                           "/link/slave/state"}
+    events = events_of(live, topics)
+    assert events[0].t == 0.0 and events[-1].t == pytest.approx(1.499, abs=1e-9)
 
 
 def test_live_recorder_killed_with_sigkill_keeps_all_but_the_last_second(services: str, tmp_path: Path) -> None:
@@ -267,6 +276,8 @@ def test_report_of_a_live_record(services: str, tmp_path: Path) -> None:
     assert m["steps"] == len(read_record(out).messages["/slave/state"]) and m["steps"] > 100 and m["dt_s"] > 0
     assert m["tracking_nrmse"] is not None and m["tracking_nrmse"] < 1.0
     assert (tmp_path / "report" / "positions.png").exists()
+    # A real-time record's states and stats share the wall clock: both play.
+    assert {"/master/stats", "/slave/stats", "/master/state"} <= set(default_topics(read_record(out)))
 
 
 def test_replay_republishes_under_its_prefix(experiment_out: Path) -> None:

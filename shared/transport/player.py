@@ -39,10 +39,27 @@ DEFAULT_TOPICS = ("/master/state", "/slave/state", "/slave/truth", "/link/master
 STATS_SUFFIX = "/stats"
 
 
+#: Log times below this (2001-09-09, 1e9 s after the epoch) are a run's own time, not the wall clock's.
+WALL_CLOCK_NS = 10**18
+
+
+def on_wall_clock(record: Record, topics: Iterable[str]) -> bool:
+    """Whether the newest message of ``topics`` was logged on the wall clock (not a run's own time)."""
+    return max((ms[-1].log_time for t in topics if (ms := record.messages.get(t))), default=0) >= WALL_CLOCK_NS
+
+
 def default_topics(record: Record) -> list[str]:
-    """The state streams and every service's stats present in ``record``."""
-    return [t for t in record.topics()
-            if t in DEFAULT_TOPICS or (t.endswith(STATS_SUFFIX) and not t.startswith("/record/"))]
+    """The state streams and every service's stats present in ``record``.
+
+    A lockstep run's states are logged at their step's time (seconds from 0), its stats at the wall
+    clock's (they carry no step): played on one time axis, the replay would last ~1.8e9 s. So
+    when the states are on the run's own time and the stats on the wall's, only the states play.
+    """
+    states = [t for t in record.topics() if t in DEFAULT_TOPICS]
+    stats = [t for t in record.topics() if t.endswith(STATS_SUFFIX) and not t.startswith("/record/")]
+    if states and stats and on_wall_clock(record, stats) != on_wall_clock(record, states):
+        return states
+    return states + stats
 
 
 @dataclass(frozen=True)
@@ -53,8 +70,9 @@ class Event:
 
 
 def events_of(record: Record, topics: Iterable[str]) -> list[Event]:
-    """The messages of ``topics``, as wire payloads, in log-time order."""
-    t0 = record.start_ns
+    """The messages of ``topics``, as wire payloads, in log-time order, timed from the first of them."""
+    topics = list(topics)
+    t0 = min((ms[0].log_time for t in topics if (ms := record.messages.get(t))), default=record.start_ns)
     out: list[Event] = []
     for topic in topics:
         suffix = key_suffix(topic)
