@@ -78,13 +78,7 @@ class SeqWatch:
 
     def as_dict(self) -> dict[str, Any]:
         """The whole log (never taken: the monitor keeps it all), for the measurements' JSON."""
-        return {"first": self.log.first, "last": self.log.last, "received": self.log.received,
-                "missing": self.log.missed.count, "backwards": self.log.backwards, "ranges": self.log.missed.ranges,
-                "unlisted": self.log.missed.unlisted, "undecodable": self.undecodable}
-
-    @property
-    def received(self) -> int:
-        return self.log.received
+        return {**self.log.as_dict(), "undecodable": self.undecodable}
 
     @property
     def gaps(self) -> int:
@@ -238,22 +232,18 @@ def _rss_row(name: str, rows: list[tuple[float, float, float]], warmup: float, s
             f"{cpu_pct:.0f} |")
 
 
-#: What each place of a loss means and what would remove it (``shared.transport.seqgaps.attribute``).
-REMEDY = {
-    "publisher": "no receiver got it, so the sender's session dropped it: control publishers use Zenoh's "
-                 "`CongestionControl.DROP`, which drops a sample when the transmission queue is still full "
-                 "after a short wait (the queue drains on Zenoh's own threads, which a starved host runs late). "
-                 "`BLOCK` would turn such a loss into a late tick; a cheaper service leaves the threads time",
-    "to proxy": "the monitor got it and the proxy did not: the hop to the proxy (a DROP sample on a full "
-                "egress queue of the router or the sender's link to the proxy) or the proxy's subscriber",
-    "proxy publisher": "the proxy got and kept it and nobody got it on the link stream: the proxy's own "
-                       "publisher (it uses `BLOCK`, so a loss here would be a fault)",
-    "to site": "the monitor got it on the link stream, the site did not: the hop from the proxy to the site "
-               "(a full egress queue: link samples are DROP on the later hops too) or the site's input queue "
-               "(a `RingChannel` of 4096)",
-    "monitor only": "only the monitor missed it: the observer's own loss (Python callbacks on a loaded host), "
-                    "not the system's",
-    "inconsistent": "a seq the site got that the proxy never had: a wrong log",
+#: What each place of a loss means, by the definition of the place (``shared.transport.seqgaps.attribute``).
+#: Why a loss happened and what would remove it are not in the report: docs/reliability.md says what
+#: was measured about that.
+MEANING = {
+    "publisher": "neither the proxy nor the monitor got it: it never left the sender's session, or was lost on "
+                 "every hop out of it",
+    "to proxy": "the monitor got it and the proxy did not: lost on the hop to the proxy or at its subscriber",
+    "proxy publisher": "the proxy got and kept it, and neither the site nor the monitor got it on the link stream",
+    "to site": "the monitor got it on the link stream and the site did not: lost on the hop to the site or in "
+               "its input queue",
+    "monitor only": "only the monitor missed it: a loss of the observer, not of the system",
+    "inconsistent": "the site got a seq the proxy never had or dropped: a log is wrong",
 }
 
 
@@ -321,8 +311,8 @@ def loss_section(where: dict[str, dict[str, Any]], stats: dict[str, list[dict]] 
                      "(criterion for nothing lost: 0). By place:")
     for place in PLACES:
         n = sum(w["places"][place] for w in where.values())
-        if n and place in REMEDY:
-            lines.append(f"- **{place}** ({n}): {REMEDY[place]}.")
+        if n and place in MEANING:
+            lines.append(f"- **{place}** ({n}): {MEANING[place]}.")
     if stats is not None and lost:
         lines += ["", "When (from the services' loop stats):", *stalls_at_losses(where, stats, queue)]
     return lines + [""]

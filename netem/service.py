@@ -29,7 +29,7 @@ import zenoh
 
 from teleop_lab.netem.lockstep import LockstepDirection, ProxyClock
 from teleop_lab.shared.blocks.channel import ChannelParams, DelayLine, direction
-from teleop_lab.shared.codec import DecodeError, DropCounter, peek_header
+from teleop_lab.shared.codec import DecodeError, DropCounter, Header, peek_header
 from teleop_lab.shared.config import parse_object
 from teleop_lab.shared.scenario_flags import PlainHelpFormatter
 from teleop_lab.shared.transport.keys import Keys
@@ -90,15 +90,16 @@ class Direction:
         payload = sample.payload.to_bytes()
         now = time.monotonic()
         try:
-            seq: int | None = peek_header(payload).seq
+            header: Header | None = peek_header(payload)
         except DecodeError:
-            seq = None  # forwarded all the same: the proxy judges delay, not content
+            header = None  # forwarded all the same: the proxy judges delay, not content
         with self._cond:
-            if seq is not None:
-                self.input_seq.see(seq)
-            if not self.line.push(now, payload):
-                if seq is not None:
-                    self.loss_seq.add(seq)
+            if header is not None:
+                self.input_seq.see(header.seq)
+            # The header travels with the payload: the release reads its send time without decoding again.
+            if not self.line.push(now, (payload, header)):
+                if header is not None:
+                    self.loss_seq.add(header.seq)
                 return
             # Due at once (T = 0) with nothing held or in flight: forward from this callback, saving
             # the hand-off to the release thread (about 1 ms). Anything else keeps to the thread,
@@ -134,17 +135,14 @@ class Direction:
                 due, self._releasing = self.line.pop(now), True
             self._release(due)
 
-    def _release(self, due: list[tuple[float, bytes]]) -> None:
+    def _release(self, due: list[tuple[float, tuple[bytes, Header | None]]]) -> None:
         """Publish what was popped, in order; only one releaser at a time (``_releasing``)."""
         t0 = time.monotonic()
         try:
-            for pushed, payload in due:
+            for pushed, (payload, header) in due:
                 self._pub.put(payload)
                 hold = time.monotonic() - pushed
-                try:
-                    age = time.time() - peek_header(payload).t_send
-                except DecodeError:
-                    age = math.nan
+                age = time.time() - header.t_send if header is not None else math.nan
                 if not math.isfinite(age):  # no usable send time: forwarded, counted, no age sample
                     age = None
                 with self._stats_lock:

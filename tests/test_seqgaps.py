@@ -45,7 +45,7 @@ def test_windows_join_to_the_live_log() -> None:
     for s in seen:
         live.see(s)
     joined = log_of(seen, windows=9)
-    assert joined.missing == Log.live(live).missing == {s for s in range(1, 999) if not (s % 7 and s % 11)}
+    assert joined.missing == Log.of([live.as_dict()]).missing == {s for s in range(1, 999) if not (s % 7 and s % 11)}
     assert (joined.first, joined.last) == (1, 999)
 
 

@@ -77,10 +77,16 @@ class SeqGaps:
         else:
             self.backwards += 1
 
-    def take(self) -> dict[str, Any]:
-        """Totals since start and the missed ranges since the last call, for a stats message."""
+    def as_dict(self) -> dict[str, Any]:
+        """Totals since start and the missed ranges not yet taken (the log is left as it is)."""
         return {"first": self.first, "last": self.last, "received": self.received, "missing": self.missed.count,
-                "backwards": self.backwards, **self.missed.take()}
+                "backwards": self.backwards, "ranges": self.missed.ranges, "unlisted": self.missed.unlisted}
+
+    def take(self) -> dict[str, Any]:
+        """:meth:`as_dict`, for a stats message; the next call lists only the ranges missed after it."""
+        out = self.as_dict()
+        self.missed.take()
+        return out
 
 
 @dataclass
@@ -114,12 +120,6 @@ class Log:
                 log.missing.update(_expand(w.get("ranges", ())))
                 log.unlisted += w.get("unlisted", 0)
         return log
-
-    @classmethod
-    def live(cls, gaps: SeqGaps) -> Log:
-        """The log of a :class:`SeqGaps` that was never taken (a monitor's own), leaving it as it is."""
-        return cls.of([{"first": gaps.first, "last": gaps.last, "ranges": gaps.missed.ranges,
-                        "unlisted": gaps.missed.unlisted}])
 
 
 def _expand(ranges: Iterable[list[int]]) -> Iterator[int]:
