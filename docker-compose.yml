@@ -114,6 +114,7 @@ services:
     environment:
       TELEOP_DELAY: "${TELEOP_DELAY:-0.25}"   # one way, both directions; the paper's T
       TELEOP_CLOCK: "${TELEOP_CLOCK:-realtime}"
+      TELEOP_PACE: "${TELEOP_PACE:-0}"   # lockstep: simulated s per wall s at most (1 to drive it from the page)
     networks: [master_site, slave_site]
     depends_on:
       router_m: {condition: service_healthy}
@@ -128,6 +129,8 @@ services:
     command: [web, --host, "0.0.0.0", --port, "8080", --scenario, "${TELEOP_SCENARIO:-paper-2dof-sine}",
               -e, "tcp/router_m:7447", --cfg, "scouting/gossip/enabled:false",
               --prefix, "${TELEOP_PREFIX:-teleop}"]
+    environment:
+      TELEOP_CLOCK: "${TELEOP_CLOCK:-realtime}"   # on lockstep the page also sets the proxy's pace
     networks: [master_site, web_public]
     ports:
       - "127.0.0.1:${TELEOP_WEB_PORT:-8080}:8080"   # loopback only: tunnel (ssh -L) to reach it

@@ -15,6 +15,7 @@ Released payloads are also published on the link keys, as in real time, for whoe
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from dataclasses import asdict
@@ -30,7 +31,16 @@ from teleop_lab.shared.transport.rtloop import ms_summary
 
 log = logging.getLogger("teleop.netem")
 SITES = ("master", "slave")
+#: A paced run more than this behind its schedule (a participant was waited for, the host was slow)
+#: starts a new schedule rather than running the owed steps in a burst a person would see as a jump.
+PACE_SLACK_S = 0.1
 
+
+def check_pace(pace: float) -> float:
+    """``pace`` as a float if it is a number >= 0 (0: unpaced); ValueError naming it otherwise."""
+    if isinstance(pace, bool) or not isinstance(pace, int | float) or not (math.isfinite(pace) and pace >= 0):
+        raise ValueError(f"pace = {pace!r}: must be a number >= 0 (simulated s per wall s; 0: as fast as possible)")
+    return float(pace)
 
 
 class LockstepDirection:
@@ -90,11 +100,14 @@ class ProxyClock:
         timeout_s: Wall-clock seconds without a state before it says whom it waits for.
         wait_for: Other participants (liveliness names, e.g. ``record``, ``demo``) that must be up
             before the first step, so that they miss none.
+        pace: Simulated seconds per wall-clock second at most (1: real time, for a person driving the
+            run from the web page); 0: as fast as the participants answer. Pacing only delays the
+            start of a step, so it never changes what a step computes.
     """
 
     def __init__(self, session: zenoh.Session, keys: Keys, down: LockstepDirection, up: LockstepDirection,
                  dt: float, steps: int | None = None, timeout_s: float = TIMEOUT_S,
-                 wait_for: tuple[str, ...] = ()) -> None:
+                 wait_for: tuple[str, ...] = (), pace: float = 0.0) -> None:
         self.session, self.keys, self.down, self.up = session, keys, down, up
         self.wait_for = set(SITES) | set(wait_for)
         self.dt, self.steps, self.timeout_s = dt, steps, timeout_s
@@ -106,12 +119,47 @@ class ProxyClock:
         self.undecodable = 0
         self._last: dict[str, bytes | None] = dict.fromkeys(SITES)
         self._stepped = time.monotonic()  # when the last step completed (wall clock)
+        self._pace_lock = threading.Lock()
+        self._pace = check_pace(pace)
+        self._anchor: tuple[float, int] | None = None  # (wall clock, step) the paced schedule starts from
+        self._window = (time.monotonic(), 0)  # (wall clock, step) of the last status: the window's factor
         self.done = threading.Event()
         self._inbox = {"master": Inbox(session, keys.master_state), "slave": Inbox(session, keys.slave_state)}
         self._pub = {s: step_publisher(session, keys.step(s)) for s in SITES}
 
+    @property
+    def pace(self) -> float:
+        return self._pace
+
+    def set_pace(self, pace: float) -> None:
+        """Change the pace from the next step on (a new schedule starts there); ValueError names a bad one."""
+        with self._pace_lock:
+            self._pace, self._anchor = check_pace(pace), None
+
+    def _wait_pace(self, k: int, stop: threading.Event) -> None:
+        """Hold step ``k`` until its time on the paced schedule (nothing when the pace is 0)."""
+        with self._pace_lock:
+            pace = self._pace
+            if pace <= 0.0:
+                return
+            now = time.monotonic()
+            if self._anchor is None:
+                self._anchor = (now, k)
+            wall0, k0 = self._anchor
+            due = wall0 + (k - k0) * self.dt / pace
+            if now - due > PACE_SLACK_S:
+                self._anchor, due = (now, k), now
+        if due > now:
+            stop.wait(due - now)
+
     def status(self) -> dict:
+        """The clock's state for the stats; ``realtime_factor``: simulated over wall time since the last call."""
+        now, k = time.monotonic(), self.k
+        wall0, k0 = self._window
+        self._window = (now, k)
+        factor = (k - k0) * self.dt / (now - wall0) if now > wall0 else 0.0
         return {"kind": "lockstep", "dt": self.dt, "step": self.k, "steps": self.steps,
+                "pace": self._pace, "realtime_factor": round(factor, 3),
                 "waiting_for": self.waiting_for, "waiting_s": round(time.monotonic() - self._stepped, 3),
                 "resends": self.resends, "repeats": self.repeats, "other": self.other,
                 "undecodable": self.undecodable, "done": self.done.is_set()}
@@ -124,6 +172,9 @@ class ProxyClock:
         log.info("lockstep: stepping from step %d at dt = %g s%s", k, self.dt,
                  f" to step {self.steps}" if self.steps is not None else "")
         while not stop.is_set() and (self.steps is None or k < self.steps):
+            self._wait_pace(k, stop)
+            if stop.is_set():
+                return
             t = k * self.dt
             self.down.begin_step()
             self.up.begin_step()

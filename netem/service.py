@@ -7,7 +7,8 @@ re-encoded. An undecodable payload is forwarded too (a proxy forwards what it is
 receivers validate and count), and counted as ``undecodable`` (header unreadable or ``t_send``
 not finite) with no age sample.
 
-Settings are changed at run time on ``<prefix>/netem/config``: ``get`` returns them as JSON; ``get``
+Settings (``delay``, ``jitter``, ``loss``, ``seed``; on the lockstep clock also ``pace``) are changed
+at run time on ``<prefix>/netem/config``: ``get`` returns them as JSON; ``get``
 with a JSON payload (or selector parameters, ``?delay=0.5``) or a ``put`` sets some of them; a bad
 value gets an error reply naming the field and changes nothing. Once a second it publishes JSON
 statistics on ``<prefix>/netem/stats``.
@@ -27,7 +28,7 @@ from dataclasses import asdict, replace
 
 import zenoh
 
-from teleop_lab.netem.lockstep import LockstepDirection, ProxyClock
+from teleop_lab.netem.lockstep import LockstepDirection, ProxyClock, check_pace
 from teleop_lab.shared.blocks.channel import ChannelParams, DelayLine, direction
 from teleop_lab.shared.codec import DecodeError, DropCounter, Header, peek_header
 from teleop_lab.shared.config import parse_object
@@ -205,15 +206,24 @@ class Netem:
         self._queryable = session.declare_queryable(k.netem_config, self._on_query)
 
     def settings(self) -> dict:
-        return asdict(self.params)
+        """The channel's settings, and the lockstep clock's ``pace`` when the proxy owns that clock."""
+        return {**asdict(self.params), **({"pace": self.clock.pace} if self.clock is not None else {})}
 
     def update(self, text: str | bytes) -> ChannelParams:
         """Validate and apply settings JSON to both directions at once; ValueError changes nothing."""
         with self._lock:
-            new = parse_settings(text, self.params)
+            changes = parse_object(text, (*SETTINGS, "pace"), "config")
+            pace = changes.pop("pace", None)
+            if pace is not None:
+                if self.clock is None:
+                    raise ValueError("config.pace: only the lockstep clock has a pace (this proxy runs on real time)")
+                pace = check_pace(pace)
+            new = parse_settings(json.dumps(changes), self.params)
             self.dirs["master/state"].configure(direction(new, "down"))
             self.dirs["slave/state"].configure(direction(new, "up"))
             self.params = new
+            if pace is not None:
+                self.clock.set_pace(pace)
         log.info("settings %s", json.dumps(self.settings()))
         return new
 
@@ -257,6 +267,20 @@ def _env_delay() -> float:
         return float(value)
     except ValueError:
         raise ValueError(f"TELEOP_DELAY={value!r} is not a number of seconds") from None
+
+
+def _pace_of(args: argparse.Namespace) -> float:
+    """``--pace``, else ``TELEOP_PACE``, else 0; ValueError naming a bad value."""
+    if args.pace is not None:
+        try:
+            return check_pace(args.pace)
+        except ValueError:
+            raise ValueError(f"--pace {args.pace!r}: must be a number >= 0 (0: as fast as possible)") from None
+    value = os.environ.get("TELEOP_PACE", "") or "0"
+    try:
+        return check_pace(float(value))
+    except ValueError:
+        raise ValueError(f"TELEOP_PACE={value!r}: must be a number >= 0 (0: as fast as possible)") from None
 
 
 def _run_defaults(args: argparse.Namespace) -> tuple[int, float]:
@@ -316,6 +340,11 @@ def main(argv: list[str] | None = None) -> int:
                              "--seed and --dt, so that a lockstep run draws and steps as the experiment does")
     parser.add_argument("--duration", type=float, default=None,
                         help="lockstep: stop stepping after this many simulated seconds (default: never)")
+    parser.add_argument("--pace", type=float, default=None,
+                        help="lockstep: at most this many simulated seconds per wall-clock second (1: real time, "
+                             "for driving the run from the web page; 0: as fast as the sites answer; env "
+                             "TELEOP_PACE, else 0); set at run time as netem/config's pace. It never changes "
+                             "what a step computes")
     parser.add_argument("--wait-for", metavar="NAME", action="append", default=[],
                         help="lockstep: also wait for this participant's liveliness token (e.g. record) before "
                              "the first step (repeatable)")
@@ -333,6 +362,9 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--dt {args.dt!r}: must be a positive number of seconds")
         if args.duration is not None and not args.duration >= 0:
             raise ValueError(f"--duration {args.duration!r}: must be >= 0 s")
+        pace = _pace_of(args)
+        if pace and clock != "lockstep":
+            raise ValueError(f"--pace {pace:g}: only the lockstep clock is paced (--clock lockstep)")
     except (ValueError, zenoh.ZError) as e:
         print(f"teleop netem: {e}", file=sys.stderr)
         return 2
@@ -344,7 +376,7 @@ def main(argv: list[str] | None = None) -> int:
         if clock == "lockstep":
             steps = None if args.duration is None else int(round(args.duration / args.dt))
             netem.clock = ProxyClock(session, netem.keys, netem.dirs["master/state"], netem.dirs["slave/state"],
-                                     args.dt, steps, wait_for=tuple(args.wait_for))
+                                     args.dt, steps, wait_for=tuple(args.wait_for), pace=pace)
             threads = [threading.Thread(target=netem.clock.run, args=(stop,), name="lockstep clock")]
         else:
             threads = [threading.Thread(target=d.run, args=(stop,), name=f"release {name}")

@@ -151,6 +151,11 @@ def test_demo_refuses_bad_flags_in_one_line_before_starting_anything(tmp_path: P
                  "duration = -2.0: must be > 0"):
         assert what in line, line
     assert proc.stdout == "" and list(tmp_path.iterdir()) == []
+    for flags, want in ((["--pace", "2"], "--pace 2: only a --lockstep run is paced"),
+                        (["--lockstep", "--pace", "nan"],
+                         "--pace nan: must be a number >= 0 (0: as fast as possible)")):
+        proc = teleop("demo", "--headless", "--router-port", str(port), *flags, timeout=60)
+        assert proc.returncode == 2 and one_error_line(proc) == f"error: {want}", (flags, proc.stderr)
 
 
 def test_demo_port_is_a_deprecated_alias_of_router_port() -> None:
@@ -317,6 +322,8 @@ def test_each_site_logs_every_setting_it_applied_once(tmp_path: Path) -> None:
     ("master", ["-c", "/nonexistent/z.json5"], "error: Zenoh configuration (--config /nonexistent/z.json5): "
                                                  "No such file or directory"),
     ("netem", ["-e", "garbage"], "teleop netem: Zenoh configuration (-e garbage): Endpoints must be of the form"),
+    ("netem", ["--pace", "1"], "teleop netem: --pace 1: only the lockstep clock is paced (--clock lockstep)"),
+    ("netem", ["--clock", "lockstep", "--pace", "-1"], "teleop netem: --pace -1.0: must be a number >= 0"),
 ])
 def test_bad_zenoh_flags_exit_2_in_one_line(command: str, flags: list[str], want: str) -> None:
     proc = teleop(command, *flags, timeout=60)

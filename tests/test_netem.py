@@ -163,7 +163,8 @@ def test_config_queryable(netem: Netem) -> None:
     before = get(s)[1]
     for bad, field in [('{"delay": -1}', "delay"), ('{"delay": "x"}', "delay"), ('{"delay": true}', "delay"),
                        ('{"loss": 1.5}', "loss"), ('{"seed": 1.5}', "seed"), ('{"bogus": 1}', "bogus"),
-                       ('{"delay": 0.1, "loss": -1}', "loss"), ("not json", "JSON"), ("[1]", "object")]:
+                       ('{"delay": 0.1, "loss": -1}', "loss"), ("not json", "JSON"), ("[1]", "object"),
+                       ('{"pace": 1}', "pace: only the lockstep clock")]:
         ok, body = get(s, bad)
         assert not ok and field in body["error"], (bad, body)
     s.put(K.netem_config, '{"delay": -5}')  # a bad put is logged and ignored
@@ -185,6 +186,21 @@ def test_config_queryable(netem: Netem) -> None:
     stats_sub.undeclare()
     stop_cleanly(proc)
     print(f"\nage at delay 50 ms: p50 {np.median(age):.3f} ms")
+
+
+def test_lockstep_pace_is_a_setting_of_the_proxy(netem: Netem) -> None:
+    proc, s = netem("--clock", "lockstep", "--pace", "0.5")  # no sites: it waits for them, and answers
+    assert get(s) == (True, {"delay": 0.0, "jitter": 0.0, "loss": 0.0, "seed": 0, "pace": 0.5})
+    assert get(s, '{"pace": 2, "delay": 0.1}') == (True, {"delay": 0.1, "jitter": 0.0, "loss": 0.0, "seed": 0,
+                                                           "pace": 2.0})
+    for bad in ('{"pace": -1}', '{"pace": "fast"}', '{"pace": true}', '{"pace": 1, "delay": -1}'):
+        ok, body = get(s, bad)
+        assert not ok and ("pace" in body["error"] or "delay" in body["error"]), (bad, body)
+    assert get(s)[1]["pace"] == 2.0 and get(s)[1]["delay"] == 0.1  # a refused setting changed nothing
+    stats, sub = collect_json(s, K.stats("netem"))
+    assert wait_for(lambda: stats and stats[-1]["clock"]["pace"] == 2.0, 3.0), stats[-1:]
+    sub.undeclare()
+    stop_cleanly(proc)
 
 
 def test_seeded_loss_drops_about_half(netem: Netem) -> None:

@@ -206,7 +206,10 @@ def _demo(port: int, *args: str) -> subprocess.CompletedProcess:
 
 def test_demo_lockstep_prints_the_experiments_summary(tmp_path: Path) -> None:
     port = free_port()
-    out = _demo(port, "--lockstep", "--duration", "2", "--summary-json", str(tmp_path / "s.json"))
+    # Paced below real time: the run may not go faster than 0.8 simulated s a wall s, and computes
+    # the same (pacing only delays a step's start).
+    pace = 0.8
+    out = _demo(port, "--lockstep", "--duration", "2", "--pace", str(pace), "--summary-json", str(tmp_path / "s.json"))
     lines = [line.removeprefix("[demo] ") for line in out.stdout.splitlines() if line.startswith("[demo]")]
     print("\n" + "\n".join(lines))
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
@@ -218,6 +221,9 @@ def test_demo_lockstep_prints_the_experiments_summary(tmp_path: Path) -> None:
         {k: v for k, v in want.items() if k != "realtime_factor"}
     # The line the experiment prints, but for the speed.
     assert summary_line(SCENARIO, {**want, "realtime_factor": got["realtime_factor"]}) in lines
+    # From before the demo's token (which the proxy waits for) to the last step, 1999 steps later on
+    # the paced schedule: at least 1999 * dt / pace of wall time, on any host.
+    assert got["realtime_factor"] <= pace * 2000 / 1999 + 1e-12, got["realtime_factor"]
 
 
 def test_demo_headless_duration(tmp_path: Path) -> None:

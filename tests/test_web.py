@@ -30,6 +30,8 @@ from teleop_lab.shared.transport import live_metrics as live
 from teleop_lab.shared.transport.keys import Keys
 from teleop_lab.web.app import WebApp
 from teleop_lab.web.bus import Bus
+from teleop_lab.web.status import status_markdown
+from tests.harness import procs
 from tests.harness.net import free_port, zconf
 from tests.harness.web import FLAGS, Collector, WebStack, chromium_or_skip, fake_proxy, step, wait_for
 
@@ -174,6 +176,39 @@ JS_GIZMO = """
   return {centre: cs, local: cLocal.toArray(), perTenthX: [xStep[0] - cs[0], xStep[1] - cs[1]], handles};
 }
 """
+
+
+def test_a_lockstep_page_sets_the_proxys_pace_and_says_when_the_clocks_differ(tmp_path: Path) -> None:
+    """``--clock lockstep``: the Network folder sets a real lockstep proxy's pace; the status names it,
+    and a page started for the other clock says so."""
+    ep, keys = f"tcp/127.0.0.1:{free_port()}", Keys("pacetest")
+    proxy = procs.start(tmp_path, "netem", "-l", ep, "--clock", "lockstep", "--prefix", keys.prefix)
+    session = zenoh.open(zconf("-e", ep))
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    bus = Bus(session, keys, 2, query_timeout=2.0)
+    try:
+        app = WebApp(server, bus, load("paper-2dof-sine"), record_dir=tmp_path, lighting="simple", clock="lockstep")
+        a = app.actions
+        wait_for(lambda: a.netem_settings()[0] is not None, 60.0, "the proxy to answer")
+        assert float(app.net_pace.value) == 1.0  # the control is there, at real time
+        ok = a.set_pace(2.0)
+        assert ok.ok and "pace 2× real time" in ok.text, ok
+        for bad in (-1.0, math.nan, 1000.0):
+            refused = a.set_pace(bad)
+            assert not refused.ok and "nothing sent" in refused.text, refused
+        assert json.loads(next(iter(session.get(keys.netem_config, timeout=2.0))).ok.payload.to_string())["pace"] == 2.0
+        wait_for(lambda: (bus.stats("netem") or (0, {}))[1].get("clock", {}).get("pace") == 2.0, 5.0, "the stats")
+        app.status(time.time())
+        assert "**Clock:** lockstep: step 0" in app.status_md.content and "paced at 2×" in app.status_md.content
+        assert "started for" not in app.status_md.content
+        other = status_markdown(bus, None, None, -math.inf, -math.inf, clock="realtime")
+        assert "**the page was started for the realtime clock (--clock realtime), the proxy runs lockstep**" in other
+    finally:
+        bus.close()
+        server.stop()
+        session.close()
+        procs.stop(proxy)
+
 
 
 def test_browser_drag_moves_master_and_slave(tmp_path: Path, artifacts: Path) -> None:

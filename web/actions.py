@@ -22,6 +22,9 @@ from teleop_lab.web.record import WebRecorder
 
 PRESETS = ("off", "sine", "random", "step")
 OBSERVERS = ("super-twisting", "finite-difference")
+#: The fastest pace the page asks of a lockstep proxy (× real time): beyond it the plots and the
+#: 3-D view, drawn at the page's rate, would show a blur; 0 asks for no pacing at all.
+MAX_PACE = 100.0
 
 
 @dataclass(frozen=True)
@@ -195,6 +198,15 @@ class Actions:
             return Notice(False, reply.text)
         return Notice(True, f"netem now: {format_netem(reply.data)}")
 
+    def set_pace(self, pace: float) -> Notice:
+        """Ask the lockstep proxy to pace the run at ``pace`` × real time (0: as fast as it can)."""
+        if not (math.isfinite(pace) and 0.0 <= pace <= MAX_PACE):
+            return Notice(False, f"pace {pace:g}: must be in [0, {MAX_PACE:g}] × real time (0: unpaced); nothing sent")
+        reply = self.bus.netem({"pace": pace})
+        if not reply.ok:
+            return Notice(False, reply.text)
+        return Notice(True, f"netem now: {format_netem(reply.data)}")
+
     def netem_settings(self) -> tuple[NetemSettings | None, str]:
         """The proxy's current settings (None and the reason if it does not answer)."""
         reply = self.bus.netem()
@@ -292,8 +304,10 @@ def format_netem(d: dict | None) -> str:
     if not d:
         return "?"
     try:
+        pace = "" if "pace" not in d else (f", pace {float(d['pace']):g}× real time" if float(d["pace"]) > 0
+                                           else ", unpaced")
         return (f"delay {float(d['delay']) * 1e3:g} ms, jitter {float(d['jitter']) * 1e3:g} ms, "
-                f"loss {float(d['loss']) * 100:g} %")
+                f"loss {float(d['loss']) * 100:g} %{pace}")
     except (KeyError, TypeError, ValueError):
         return str(d)
 

@@ -27,6 +27,7 @@ from teleop_lab.shared.robots import Robot
 from teleop_lab.shared.scenario import Scenario, ScenarioError, load
 from teleop_lab.shared.scenario_flags import PlainHelpFormatter
 from teleop_lab.shared.transport.keys import Keys
+from teleop_lab.shared.transport.lockstep import add_clock_argument, clock_from
 from teleop_lab.shared.transport.zenoh_cli import (
     add_zenoh_arguments,
     config_from_args,
@@ -113,12 +114,15 @@ class WebApp:
         record_dir: Folder for recordings.
         lighting: ``studio`` (environment map and shadows) or ``simple`` (plain lights, no
             shadows: far cheaper for a browser without a GPU, e.g. headless Chromium in CI).
+        clock: The clock the services run on (``realtime`` or ``lockstep``; None: whichever, e.g. a
+            replay): on lockstep the Network folder also sets the proxy's pace, and the status says
+            when the proxy runs another clock than the one given.
     """
 
     def __init__(self, server: viser.ViserServer, bus: Bus, scenario: Scenario, rate_hz: float = 30.0,
-                 record_dir: Path = Path("recordings"), lighting: str = "studio") -> None:
+                 record_dir: Path = Path("recordings"), lighting: str = "studio", clock: str | None = None) -> None:
         self.server, self.bus, self.scenario, self.rate_hz = server, bus, scenario, rate_hz
-        self.lighting = lighting
+        self.lighting, self.clock = lighting, clock
         base = Path(scenario.source).parent if scenario.source else None
         self.master_robot: Robot = make_robot(scenario.master.robot, "master", base)
         self.slave_robot: Robot = make_robot(scenario.slave.robot, "slave", base)
@@ -311,6 +315,10 @@ class WebApp:
             apply_net = g.add_button("Apply network")
             apply_net.on_click(lambda e: self._show(self.actions.netem(
                 float(self.net_delay.value), float(self.net_jitter.value), float(self.net_loss.value)), e.client))
+            if self.clock == "lockstep":
+                self.net_pace = g.add_number("Pace (× real time, 0: unpaced)", 1.0, min=0.0, step=0.5)
+                apply_pace = g.add_button("Apply pace")
+                apply_pace.on_click(lambda e: self._show(self.actions.set_pace(float(self.net_pace.value)), e.client))
             self.net_md = g.add_markdown("*proxy settings: asking…*")
         self.slave_folder = g.add_folder("Slave", expand_by_default=True)
         with self.slave_folder:
@@ -643,7 +651,7 @@ class WebApp:
     def status(self, now: float) -> None:
         """Refresh the status panel and the labels (twice a second)."""
         m, s = self.master, self.slave
-        self.status_md.content = status_markdown(self.bus, m, s, self._t_master, self._t_slave, now)
+        self.status_md.content = status_markdown(self.bus, m, s, self._t_master, self._t_slave, now, self.clock)
         # Labels are scene nodes: write them only when their text changes (each write makes the
         # browser re-render the 3-D view).
         _set_text(self.net_label, network_label(delays(self.bus, m, s)))
@@ -733,7 +741,8 @@ class Page:
         self.server = viser.ViserServer(host=args.host, port=args.port, label="teleop-lab", verbose=False)
         self.bus = Bus(session, keys, n)
         try:
-            self.app = WebApp(self.server, self.bus, scenario, args.rate, args.record_dir, args.lighting)
+            self.app = WebApp(self.server, self.bus, scenario, args.rate, args.record_dir, args.lighting,
+                              getattr(args, "clock", None))  # teleop replay: no --clock
         except BaseException:
             self.bus.close()
             self.server.stop()
@@ -756,6 +765,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--scenario", default="paper-2dof-sine",
                     help="the scenario the services run: a built-in name or a TOML file (default: %(default)s)")
     add_page_arguments(ap)
+    add_clock_argument(ap, "the services' clock: realtime, or lockstep (the proxy steps them; the page then "
+                           "also sets the proxy's pace) (default: env TELEOP_CLOCK, else realtime)")
     add_zenoh_arguments(ap, default_mode="peer")
     return ap
 
@@ -767,6 +778,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         scenario = load(args.scenario)
+        args.clock = clock_from(args)
         conf = config_from_args(args)
         keys = keys_from_args(args)
     except (ScenarioError, ValueError, zenoh.ZError) as exc:

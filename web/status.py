@@ -138,24 +138,40 @@ def _rate(c: StreamCounter) -> str:
     return f"{r:.0f}/s" if math.isfinite(r) else "–"
 
 
-def clock_text(netem: tuple[float, dict] | None) -> str:
-    """What clock the run is on, from the proxy's stats: real time, or the lockstep step it is at."""
+def clock_text(netem: tuple[float, dict] | None, expected: str | None = None) -> str:
+    """What clock the run is on, from the proxy's stats: real time, or the lockstep step it is at.
+
+    Args:
+        netem: The proxy's newest stats (arrival time, JSON), or None.
+        expected: The clock the page was started for (``teleop web --clock``); a proxy on another
+            one is said, in bold.
+    """
     clock = (netem[1].get("clock") if netem is not None else None) or {}
-    if clock.get("kind") != "lockstep":
-        return "real time (each site ticks on its host's clock)" if netem is not None else "unknown (no proxy stats)"
+    kind = "lockstep" if clock.get("kind") == "lockstep" else "realtime" if netem is not None else None
+    mismatch = ""
+    if expected and kind and kind != expected:
+        mismatch = (f"; **the page was started for the {expected} clock (--clock {expected}), the proxy runs "
+                    f"{'lockstep' if kind == 'lockstep' else 'real time'}**")
+    if kind != "lockstep":
+        text = "real time (each site ticks on its host's clock)" if netem is not None else "unknown (no proxy stats)"
+        return text + mismatch
     step, dt = int(clock.get("step", 0)), float(clock.get("dt", 0.001))
     text = f"lockstep: step {step} (t = {step * dt:.3f} s simulated)"
     if clock.get("done"):
-        return text + ", done"
+        return text + ", done" + mismatch
     waiting = float(clock.get("waiting_s") or 0.0)
     if clock.get("waiting_for") and waiting >= 1.0:  # a step's own wait is a millisecond: this is a stall
-        return text + f", **waiting {waiting:.0f} s for the {clock['waiting_for']}**"
-    return text
+        return text + f", **waiting {waiting:.0f} s for the {clock['waiting_for']}**" + mismatch
+    if isinstance(clock.get("realtime_factor"), int | float):
+        pace = clock.get("pace")
+        paced = f"paced at {pace:g}×" if isinstance(pace, int | float) and pace > 0 else "unpaced"
+        text += f", {clock['realtime_factor']:.2f}× real time ({paced})"
+    return text + mismatch
 
 
 def status_markdown(bus: Bus, master: MasterState | None, slave: SlaveState | None, t_master: float,
-                    t_slave: float, now: float | None = None) -> str:
-    """The whole status panel as markdown."""
+                    t_slave: float, now: float | None = None, clock: str | None = None) -> str:
+    """The whole status panel as markdown (``clock``: the clock the page was started for)."""
     now = time.time() if now is None else now
     alive = bus.alive()
     lines = ["**Services** (Zenoh liveliness)  ",
@@ -176,7 +192,7 @@ def status_markdown(bus: Bus, master: MasterState | None, slave: SlaveState | No
     lines += [f"**Slave watchdog:** {watchdog}{observer}", "",
               f"**Controller** (as each site reports): {controller_text(running(bus, now))}", ""]
 
-    lines += [f"**Clock:** {clock_text(bus.stats('netem'))}", ""]
+    lines += [f"**Clock:** {clock_text(bus.stats('netem'), clock)}", ""]
     d = delays(bus, master, slave)
     lines += ["**Delay, one way**", "",
               "| | master → slave | slave → master |", "|---|---|---|",

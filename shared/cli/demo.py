@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import socket
 import sys
 import threading
@@ -127,6 +128,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap.add_argument("--lockstep", action="store_true",
                     help="run on the lockstep clock: the proxy steps the sites, the run computes what "
                          "teleop experiment computes, at whatever speed the host allows")
+    ap.add_argument("--pace", type=float, default=None,
+                    help="with --lockstep: at most this many simulated seconds per wall second (default: 1, "
+                         "real time, with the web UI; 0, as fast as possible, with --headless); it never "
+                         "changes what the run computes")
     ap.add_argument("--no-restart", action="store_true",
                     help="stop all when a service dies (default: restart it, up to 5 times within 60 s; "
                          "its 6th crash stops all)")
@@ -150,6 +155,12 @@ def check_args(args: argparse.Namespace) -> tuple[Scenario, list[str]]:
         problems.append(f"--router-port {args.router_port}: must be a TCP port, 0 to 65535 (0: any free one)")
     if not 0 <= args.web_port <= 65535:
         problems.append(f"--web-port {args.web_port}: must be a TCP port, 0 to 65535 (0: any free one)")
+    if args.pace is not None and not args.lockstep:
+        problems.append(f"--pace {args.pace:g}: only a --lockstep run is paced")
+    elif args.pace is not None and not (math.isfinite(args.pace) and args.pace >= 0):
+        problems.append(f"--pace {args.pace!r}: must be a number >= 0 (0: as fast as possible)")
+    elif args.pace is None:
+        args.pace = 0.0 if args.headless else 1.0
     if args.headless and args.web_port != 8080:
         notes.append("--web-port is ignored with --headless (no web UI)")
     for flag, value in (("--record", args.record), ("--summary-json", args.summary_json)):
@@ -202,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
             clock = ["--clock", "lockstep"]
             sup.start("netem", [*conn, *clock, "--delay", repr(delay), "--jitter", repr(c.jitter),
                                              "--loss", repr(c.loss), "--seed", str(scenario.seed), "--dt",
-                                             repr(scenario.dt), "--wait-for", "demo",
+                                             repr(scenario.dt), "--pace", repr(args.pace), "--wait-for", "demo",
                                              *(["--wait-for", "record"] if args.record else []),
                                              *(["--duration", repr(args.duration)] if args.duration else [])])
         else:
@@ -217,7 +228,8 @@ def main(argv: list[str] | None = None) -> int:
             sup.start("record", [*conn, "-m", "client", "--out", args.record, "--scenario",
                                  args.scenario, "--wait", repr(READY_S + 60.0)])
         if web:
-            sup.start("web", [*conn, "--scenario", args.scenario, "--port", str(args.web_port)], threading.Event())
+            sup.start("web", [*conn, *clock, "--scenario", args.scenario, "--port", str(args.web_port)],
+                      threading.Event())
         # Lockstep: a peer, so that what the sites publish reaches the demo over direct links that
         # outlive a router's crash (a client hears nothing while its router is down, and a lockstep
         # summary needs every step); run_lockstep lets the proxy step only once those links are up.
@@ -332,11 +344,13 @@ def run_lockstep(args: argparse.Namespace, scenario: Scenario, session: zenoh.Se
     if linked < peers and not stop.is_set():
         say("demo", f"linked to {linked} of the {peers} peer services after {READY_S:g} s: not starting the clock")
         return 1
-    token = session.liveliness().declare_token(keys.alive("demo"))
     steps = int(round(scenario.duration / scenario.dt)) if args.duration else None
     say("demo", "all services up, lockstep clock" + (f", running {steps} steps ({args.duration:g} s simulated)"
-                                                     if steps else ", Ctrl-C stops"))
+                                                     if steps else ", Ctrl-C stops")
+        + (f", paced at {args.pace:g}× real time" if args.pace else ""))
+    # The wall time is counted from before the token the proxy waits for: no step can start earlier.
     t0, shown, done_at = time.monotonic(), 0.0, 0.0
+    token = session.liveliness().declare_token(keys.alive("demo"))
     while not stop.wait(0.05):
         if why := sup.poll():
             say("demo", why)

@@ -41,12 +41,12 @@ TIMEOUT_S = 10.0
 RESEND_S = 1.0
 
 
-def add_clock_argument(ap: argparse.ArgumentParser) -> None:
-    """``--clock realtime|lockstep`` (default: ``TELEOP_CLOCK``, else ``realtime``)."""
+def add_clock_argument(ap: argparse.ArgumentParser, help: str | None = None) -> None:
+    """``--clock realtime|lockstep`` (default: ``TELEOP_CLOCK``, else ``realtime``); ``help``: what it means there."""
     ap.add_argument("--clock", choices=CLOCKS, default=None,
-                    help="realtime: tick at the scenario's dt on this host's clock; lockstep: step only when "
-                         "the proxy (netem --clock lockstep) says a step is due (default: env TELEOP_CLOCK, "
-                         "else realtime)")
+                    help=help or "realtime: tick at the scenario's dt on this host's clock; lockstep: step only when "
+                                 "the proxy (netem --clock lockstep) says a step is due (default: env TELEOP_CLOCK, "
+                                 "else realtime)")
 
 
 def clock_from(args: argparse.Namespace) -> str:

@@ -59,7 +59,7 @@ class Stack:
                 "netem": [*ep, *clock, "--delay", repr(self.delay), *self.netem_args],
                 "slave": [*ep, *clock, "--scenario", self.scenario],
                 "master": [*ep, *clock, "--scenario", self.scenario],
-                "web": [*ep, "--scenario", self.scenario, "--port", str(self.web_port)]}[name]
+                "web": [*ep, *clock, "--scenario", self.scenario, "--port", str(self.web_port)]}[name]
 
     def boot(self, names: tuple[str, ...] = ("netem", "slave", "master"), *, track: bool = True,
              record: tuple[str, ...] = ()) -> Stack:

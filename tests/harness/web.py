@@ -135,8 +135,9 @@ class WebStack:
         self._start("master", *common, *clock_args, "--scenario", str(scenario))
         # 15 Hz instead of 30 and plain lights: the same code paths, far less software rendering
         # for a shared 2-core machine (the environment map's prefiltering alone costs seconds).
-        self._start("web", *common, "-m", "client", "--scenario", str(scenario), "--port", str(free_port()),
-                    "--rate", "15", "--lighting", "simple", "--record-dir", str(tmp / "rec"))
+        self._start("web", *common, *clock_args, "-m", "client", "--scenario", str(scenario),
+                    "--port", str(free_port()), "--rate", "15", "--lighting", "simple",
+                    "--record-dir", str(tmp / "rec"))
         self.url = wait_for(self._web_url, 60.0, "teleop web to print its address", step=0.2)
 
     def _start(self, name: str, *args: str) -> None:
