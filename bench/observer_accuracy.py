@@ -181,7 +181,7 @@ def main() -> None:
     bounds = ObserverConfig().bounds
     lam, alpha = levant_gains(bounds)
     ol, cl = open_loop(), closed_loop()
-    forms = [*MAIN, "FD + 20 Hz LPF"]
+    forms = [*MAIN, FD_FORM]
     out = [
         "# Slave observer: accuracy",
         "",
@@ -253,7 +253,18 @@ def main() -> None:
             "first switch.", "", "| form | before | after the switch back | ratio |", "|---|---|---|---|"]
     for f, (b, a) in restart.items():
         out.append(f"| {f} | {b:.4f} | {a:.4f} | {a / b:.1f}× |")
-    out += ["", "## What it shows", "", *notes(ol, by, default), *restart_notes(restart, by), ""]
+    conv = [convergence(f) for f in (*MAIN, FD_FORM)]
+    out += ["", "## Convergence from an initial error", "",
+            f"`{CONV_ON}`, {CONV_S:g} s, each estimator in the loop started with the velocity estimate "
+            f"{_fmt_error()} rad/s while the slave is at rest (`observer.initial_error`): `observer_convergence_s`, "
+            f"the time after which the velocity error stays within {conv[0]['band']:.3f} rad/s (3 encoder counts "
+            "per sample, `3Δ/Ts`) on both joints (shared/analysis/metrics.py).", "",
+            "| form | enters the band for good after |", "|---|---|"]
+    for r in conv:
+        out.append(f"| {r['form']} | " + (f"{r['conv'] * 1e3:.0f} ms" if r["conv"] < r["end"] else "not in the run")
+                   + " |")
+    out += ["", "## What it shows", "", *notes(ol, by, default), *restart_notes(restart, by),
+            *convergence_notes(conv), ""]
     text = "\n".join(out)
     print(text)
     (ROOT / "docs").mkdir(exist_ok=True)
@@ -261,6 +272,45 @@ def main() -> None:
 
 
 SWITCH_ON, SWITCH_S = "paper-2dof-sine", (3.0, 3.0, 3.0)
+#: Convergence from an initial error: the scenario, its length and the estimate's start (rad/s).
+CONV_ON, CONV_S, CONV_ERROR = "paper-2dof-sine", 3.0, (1.0, -1.0)
+FD_FORM = "FD + 20 Hz LPF"
+
+
+def convergence(form_name: str) -> dict:
+    """``observer_convergence_s`` of ``form_name`` in the loop, started ``CONV_ERROR`` off the truth."""
+    from teleop_lab.shared.experiment import run as run_experiment
+    from teleop_lab.shared.scenario import load
+
+    over: dict[str, object] = {"duration": CONV_S, "observer.initial_error": list(CONV_ERROR)}
+    if form_name == FD_FORM:
+        over["observer.kind"] = "finite-difference"
+    else:
+        form = FORMS[form_name]
+        over["observer.discretization"] = form["discretization"]
+        if not form.get("paper"):
+            over |= {"observer.lam": [], "observer.alpha": []}
+    sc = load(CONV_ON, over)
+    m = run_experiment(scenario=sc).metrics
+    return {"form": form_name, "conv": float(m["observer_convergence_s"]), "band": float(m["observer_band"]),
+            "end": CONV_S - sc.dt}
+
+
+def convergence_notes(rows: list[dict]) -> list[str]:
+    """One sentence per form: entered the band (criterion: before the run's last sample) or not."""
+    out = []
+    for r in rows:
+        if r["conv"] < r["end"]:
+            out.append(f"- From {_fmt_error()} rad/s off, {r['form']} enters the {r['band']:.3f} rad/s band for good "
+                       f"after {r['conv'] * 1e3:.0f} ms (criterion: before the run's last sample, {r['end']:g} s).")
+        else:
+            out.append(f"- From {_fmt_error()} rad/s off, {r['form']} does not stay within the {r['band']:.3f} rad/s "
+                       f"band by the end of the {CONV_S:g} s run (criterion: before its last sample).")
+    return out
+
+
+def _fmt_error() -> str:
+    return ", ".join(f"{e:+g}" for e in CONV_ERROR)
 
 
 def switch_back(form_name: str) -> tuple[float, float]:

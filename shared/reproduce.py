@@ -31,6 +31,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
+from teleop_lab.shared.analysis import metrics as M  # noqa: E402
 from teleop_lab.shared.analysis import stability  # noqa: E402
 from teleop_lab.shared.analysis.figures import (  # noqa: E402
     dash,
@@ -47,6 +48,10 @@ from teleop_lab.shared.sweep import run_case  # noqa: E402
 
 MASTER, SLAVE, EST1, EST2 = "tab:blue", "tab:red", "tab:green", "k"
 MAX_POINTS = 5000
+#: A slave torque is called chattering-free when its part above the moving average of
+#: metrics.CHATTER_WINDOW_S is at most this share of it (metrics.chattering): a fifth leaves the
+#: motion's own torque dominant.
+CHATTER_FREE_SHARE = 0.2
 
 
 @dataclass(frozen=True)
@@ -354,6 +359,7 @@ def case_metrics(r: Result) -> dict[str, object]:
         "tracking_max_error": m["tracking_max_error"], "tracking_rmse": m["tracking_rmse"],
         "vel_rmse_obs": max(m["velocity_rmse_observer"]), "vel_rmse_fd": max(m["velocity_rmse_fd"]),
         "acc_rmse_obs": max(m["acceleration_rmse_observer"]), "obs_conv_s": m["observer_convergence_s"],
+        "obs_gates_s": m["observer_gates_s"],
         "manifold_rms": m["manifold_rms"], "max_torque_slave": m["max_torque_slave"],
         "max_torque_master": float(np.max(np.abs(s["u_m"]))), "contact_time_s": m["contact_time_s"],
         "energy_min": float(E.min()), "energy_final": float(E[-1]),
@@ -362,6 +368,7 @@ def case_metrics(r: Result) -> dict[str, object]:
         "error_first_half": float(np.sqrt(np.mean(e[: len(e) // 2] ** 2))),
         # Sample-to-sample change relative to the signal's RMS: comparable across robots and units.
         "u_s_roughness": _roughness(s["u_s"]), "u_m_roughness": _roughness(s["u_m"]),
+        "chattering_rms": max(m["chattering_rms"]), "chattering_share": max(m["chattering_share"]),
         "master_bounce": _bounce(s),
     }
 
@@ -448,12 +455,16 @@ def write_results(runs: dict[tuple[str, str], Result], figs: dict[str, dict[str,
         "NRMSE divides its RMS by the RMS of the reference; *free* leaves out samples in contact (where the wall "
         "holds the slave back on purpose). Velocity RMSE is against the simulator's true velocity (worst joint). "
         "Channel energy: `∫ −(τ_m·q̇_m + τ_s·q̇_s) dt` at the two ports (a passivity observer's reading, "
-        "`shared/analysis/metrics.py`); negative means the controllers put energy in.")
+        "`shared/analysis/metrics.py`); negative means the controllers put energy in. *u_s chatter share*: the "
+        f"slave torque's part above its {M.CHATTER_WINDOW_S * 1e3:g} ms moving average, as a share of its RMS "
+        "(worse joint; 0 smooth, 1 all switching). *obs conv*: the time after which the observer's velocity error "
+        "stays within 3 encoder counts per sample (`3Δ/Ts`) up to the first contact (`observer_convergence_s`).")
     add("")
     cols = [("tracking_nrmse", "NRMSE"), ("tracking_nrmse_free", "NRMSE free"), ("tracking_max_error", "max err (rad)"),
             ("vel_rmse_obs", "vel RMSE obs"), ("vel_rmse_fd", "vel RMSE FD"), ("acc_rmse_obs", "acc RMSE obs"),
             ("obs_conv_s", "obs conv (s)"), ("manifold_rms", "I_e RMS"), ("max_torque_slave", "max |u_s|"),
-            ("contact_time_s", "contact (s)"), ("energy_min", "min energy (J)")]
+            ("chattering_share", "u_s chatter share"), ("contact_time_s", "contact (s)"),
+            ("energy_min", "min energy (J)")]
     add("| case | eq. 9 | " + " | ".join(c for _, c in cols) + " |")
     add("|---|---|" + "---|" * len(cols))
     for case in CASES:
@@ -609,6 +620,14 @@ def _figure_sentences(cm: dict, g) -> dict[str, str]:  # noqa: ANN001
         return (f"through {_f(c, 3)} s of contact with the stop" if c > 0 else
                 "(this run is too short to reach the stop: no contact)")
 
+    def chatter(key: str) -> str:
+        share, rms = g(key, "exact", "chattering_share"), g(key, "exact", "chattering_rms")
+        measured = (f"the slave torque's part above its {M.CHATTER_WINDOW_S * 1e3:g} ms moving average is "
+                    f"{_f(rms)} N m RMS, {_f(share, 2)} of it (the worse joint; chattering-free means a share "
+                    f"≤ {CHATTER_FREE_SHARE:g})")
+        return (f"matches the paper's smooth control signals: {measured}" if share <= CHATTER_FREE_SHARE else
+                f"differs: the paper's control signals show no chattering; here {measured}")
+
     r1, r2 = g(c1d, "exact", "u_s_roughness"), g(c2, "exact", "u_s_roughness")
     smoother = ("matches: case 2's slave control is smoother than case 1's, as the paper says" if r2 < r1 else
                 "differs: the paper finds case 2's slave control smoother than case 1's; here it is not")
@@ -623,12 +642,11 @@ def _figure_sentences(cm: dict, g) -> dict[str, str]:  # noqa: ANN001
                       f"slave back on purpose) and stays stable {contact(c1d)}. The paper's remark that a large "
                       f"delay hurts most in contact: the master keeps moving for `2T` = 4 s before the stop's "
                       f"force reaches it."),
-        "fig05.png": (f"matches: both control signals are continuous (the sign is integrated, eq. 11), without "
-                      f"chattering; max `|u_s|` {_f(g(c1d, 'exact', 'max_torque_slave'))} N m, max `|u_m|` "
-                      f"{_f(g(c1d, 'exact', 'max_torque_master'))} N m. Differs: the paper's signals carry the "
+        "fig05.png": (f"{chatter(c1d)}; max `|u_s|` {_f(g(c1d, 'exact', 'max_torque_slave'))} N m, max `|u_m|` "
+                      f"{_f(g(c1d, 'exact', 'max_torque_master'))} N m. The paper's signals also carry the "
                       f"rig's measurement noise; here the master's state is exact."),
         "fig06.png": (f"matches: the estimation errors are small and centred at zero once the observer's gates "
-                      f"are open ({_f(g(c1d, 'exact', 'obs_conv_s'), 3)} s): velocity "
+                      f"are open ({_f(g(c1d, 'exact', 'obs_gates_s'), 3)} s): velocity "
                       f"{_f(g(c1d, 'exact', 'vel_rmse_obs'))} rad/s, acceleration "
                       f"{_f(g(c1d, 'exact', 'acc_rmse_obs'))} rad/s² RMS; the acceleration error shows the "
                       f"quantised encoder's steps, which the paper's scale would hide."),
@@ -647,7 +665,8 @@ def _figure_sentences(cm: dict, g) -> dict[str, str]:  # noqa: ANN001
                       "Differs: the true acceleration jumps at contact onset (wall stiffness), which the "
                       "observer's third stage smooths over a few samples."),
         "fig10_zoom.png": "the zoomed bottom panel of Fig. 10: slave acceleration and its estimate over one second.",
-        "fig11.png": (f"{smoother} (sample-to-sample change of `u_s` relative to its RMS: {_f(r2)} in case 2, "
+        "fig11.png": (f"{chatter(c2)}. {smoother[0].upper()}{smoother[1:]} (sample-to-sample change of `u_s` "
+                      f"relative to its RMS: {_f(r2)} in case 2, "
                       f"{_f(r1)} in case 1 at `T = 2 s`). The paper attributes the difference to the virtual "
                       f"master's noise-free signals; in simulation both masters are noise-free, so what remains "
                       f"is the encoder's quantisation through the observer and the slave's dynamics."),

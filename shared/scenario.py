@@ -159,6 +159,9 @@ class ObserverConfig:
             compares them (with the paper's gains on a 17-bit encoder, ``implicit`` is the raw
             backward difference; ``implicit-cell`` with the rule's gains is not, but it does not
             recover from a restart while the slave moves).
+        initial_error: The estimator's velocity estimate at the start, per joint (rad/s, or m/s
+            for a prismatic joint), while the slave starts at rest: an initial estimation error
+            to measure the convergence from (``observer_convergence_s``); empty: none.
     """
 
     kind: ObserverKind = "super-twisting"
@@ -169,6 +172,7 @@ class ObserverConfig:
     discretization: Literal["explicit", "implicit", "implicit-cell"] = "implicit"
     output: Literal["tilde", "hat"] = "tilde"
     fd_cutoff_hz: Positive = 20.0
+    initial_error: tuple[float, ...] = ()
 
 
 # An empty gain () means "derived from the scenario's impedance gains" (see each config).

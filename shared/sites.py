@@ -203,8 +203,12 @@ class SlaveSite:
         self.x = self.plant.initial_state(np.asarray(cfg.robot.q0) if cfg.robot.q0 else None)
         y0 = self.encoder.measure(self.x.q)
         #: The estimator's and the baseline's states, each stacked in one array (observer.estimate).
-        self.xe = self.estimator.stacked(self.estimator.initial_state(y0))
-        self.xb = self.baseline.stacked(self.baseline.initial_state(y0))
+        # observer.initial_error: the slave starts at rest, the estimate off it (the same for the
+        # baseline, so that both converge from the same error).
+        dq0 = vector(scenario.observer.initial_error, n, "observer.initial_error") \
+            if scenario.observer.initial_error else None
+        self.xe = self.estimator.stacked(self.estimator.initial_state(y0, dq0))
+        self.xb = self.baseline.stacked(self.baseline.initial_state(y0, dq0))
         self.xc = self.controller.initial_state(y0)
         self.seq = 0
         self.counters = SlaveCounters()

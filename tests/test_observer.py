@@ -326,6 +326,8 @@ def test_bad_other_arguments_name_the_field() -> None:
         SuperTwistingParams.levant((1.0, 0.0, 1.0))
     with pytest.raises(ValueError, match="y0"):
         st(2).initial_state(np.zeros(3))
+    with pytest.raises(ValueError, match="dq0"):
+        st(2).initial_state(np.zeros(2), np.array([1.0, np.nan]))
 
 
 # --- implicit-cell: the encoder reading as its quantisation cell ---------------------------

@@ -3,18 +3,40 @@ distributed run (its recorded streams) are judged by the same code.
 
 Definitions (the output contract of ``teleop experiment``):
 - ``tracking_nrmse``: RMS of ``q_s(t) − K_p q_m(t − T)`` after ``settle_s``, over the RMS of
-  ``K_p q_m``, joints pooled. ``T`` is the channel's delay, known to the evaluation only.
+  ``K_p q_m``, joints pooled. ``T`` is the channel's delay *setting*, known to the evaluation only:
+  with jitter or loss the slave acts on messages older than ``T``, and this metric counts that
+  extra age as tracking error.
+- ``tracking_nrmse_received``: the same against the master's position in the message the slave
+  really had at each sample (its ``echo_seq``: the delay each message actually had, jitter and
+  loss included), over samples where it had one; the same scale. Equal to ``tracking_nrmse`` for a
+  constant delay; nan for a series without the master's seqs (a live record's report).
 - ``tracking_nrmse_free``: the same over samples without contact (the wall holds the slave back
   on purpose while in contact).
 - ``velocity_rmse_observer`` / ``velocity_rmse_fd``: per joint, against the simulator's true
-  velocity, after the observer's convergence time.
-- ``observer_convergence_s``: the time after which the observer's gates (eq. 42) stay on.
+  velocity, after ``observer_gates_s``.
+- ``observer_gates_s``: when the observer's gates (eq. 42) have first been on for 0.2 s.
+- ``observer_convergence_s``: the time from the run's start after which the observer's velocity
+  error ``|dq̂ − q̇|`` stays within ``velocity_band`` on every joint, up to the end of the run or the
+  first contact, whichever comes first (an impact is a new initial error). The band is stated by
+  the caller: :func:`shared.analysis.summary.run_metrics` takes ``BAND_COUNTS`` encoder counts per
+  sample (``3 Δ / Ts``: the backward difference's own error is up to ``Δ / Ts``). From an initial
+  error (``observer.initial_error``) it is the finite-time convergence the observer promises; the
+  run's length if it never gets there; nan without a band.
 - ``manifold_rms``: RMS of the residual ``I_e`` (eq. 7) after ``settle_s``, outside watchdog holds.
+- ``chattering_rms``: per joint, the RMS of the slave's torque ``u_s`` about its centred moving
+  average over ``CHATTER_WINDOW_S`` (50 ms), after ``settle_s``: the part of the torque that
+  switches faster than the motion; in N m (N for a prismatic joint). ``chattering_share``: that
+  part's share of the torque's RMS, ``rms_fast / √(rms_fast² + rms_average²)`` (0: smooth; 1: all
+  switching, nothing slow).
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+#: The moving average the chattering metric takes the torque's switching part about: 50 ms, far
+#: above the 1 ms sample and below the paper's motions (0.1–0.5 Hz; a contact transient's ~0.1 s).
+CHATTER_WINDOW_S = 0.05
 
 
 def _rms(a: np.ndarray) -> float:
@@ -48,8 +70,58 @@ def convergence_time(t: np.ndarray, converged: np.ndarray, hold_s: float = 0.2) 
     return float(t[-1])
 
 
+def moving_average(x: np.ndarray, width: int) -> np.ndarray:
+    """Centred moving average of each column of ``x`` over ``width`` samples (odd; shorter at the
+    ends, where the window is cut)."""
+    half = width // 2
+    c = np.cumsum(np.vstack((np.zeros((1, x.shape[1])), x)), axis=0)
+    i = np.arange(len(x))
+    lo, hi = np.maximum(i - half, 0), np.minimum(i + half + 1, len(x))
+    return (c[hi] - c[lo]) / (hi - lo)[:, None]
+
+
+def chattering(u: np.ndarray, mask: np.ndarray, dt: float, window_s: float = CHATTER_WINDOW_S
+               ) -> tuple[list[float], list[float]]:
+    """Per joint: the RMS of ``u`` about its moving average over ``window_s`` where ``mask`` holds
+    (samples within half a window of either end left out), and its share ``rms_fast /
+    √(rms_fast² + rms_average²)`` in [0, 1]."""
+    width = max(1, int(round(window_s / dt))) | 1
+    half = width // 2
+    inside = mask.copy()
+    inside[:half], inside[len(inside) - half:] = False, False
+    slow = moving_average(u, width)
+    rms = [_rms(c) for c in (u - slow)[inside].T]
+    rms_slow = [_rms(c) for c in slow[inside].T]
+    return rms, [r / np.hypot(r, a) if np.hypot(r, a) > 0 else float("nan") for r, a in zip(rms, rms_slow, strict=True)]
+
+
+def received_reference(s: dict[str, np.ndarray], K_p: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """``K_p q_m`` of the master message the slave had at each sample (by its ``echo_seq``) and
+    where it had one, or None without the seqs in the series."""
+    if "seq_m" not in s or "echo_seq_s" not in s:
+        return None
+    seq, echo = s["seq_m"], s["echo_seq_s"]
+    order = np.argsort(seq, kind="stable")
+    pos = np.clip(np.searchsorted(seq[order], echo), 0, len(seq) - 1)
+    idx = order[pos]
+    have = (echo >= 0) & (seq[idx] == echo)
+    return s["q_m"][idx] @ K_p.T, have
+
+
+def band_entry(t: np.ndarray, error: np.ndarray, band: float, until: int) -> float:
+    """The time after which every column of ``error`` stays within ``±band`` over ``[0, until)``
+    (``t[0]`` if it always was; ``t[until - 1]`` if the last sample is outside)."""
+    if until <= 0:
+        return float("nan")
+    outside = np.flatnonzero(np.any(np.abs(error[:until]) > band, axis=1))
+    if not outside.size:
+        return float(t[0])
+    last = int(outside[-1])
+    return float(t[min(last + 1, until - 1)])
+
+
 def compute(s: dict[str, np.ndarray], *, K_p: np.ndarray, delay_s: float, dt: float,
-            settle_s: float = 1.0) -> dict[str, object]:
+            settle_s: float = 1.0, velocity_band: float | None = None) -> dict[str, object]:
     """All metrics of one run from its series (see the module docstring)."""
     t = s["t"]
     ref = delayed(s["q_m"], int(round(delay_s / dt))) @ K_p.T
@@ -63,18 +135,33 @@ def compute(s: dict[str, np.ndarray], *, K_p: np.ndarray, delay_s: float, dt: fl
     vel_err_fd = s["dq_fd"][conv] - s["dq_s"][conv]
     acc_err_obs = s["ddq_hat"][conv] - s["ddq_s"][conv]
     active = after & ~s["hold"]
+    received = received_reference(s, K_p)
+    nrmse_received = float("nan")
+    if received is not None and scale > 0 and (after & received[1]).any():
+        use = after & received[1]
+        nrmse_received = _rms(s["q_s"][use] - received[0][use]) / scale
+    chatter_rms, chatter_share = chattering(s["u_s"], after, dt)
+    converged_s = float("nan")
+    if velocity_band is not None:
+        contact = np.flatnonzero(np.any(s["f_e_true"] != 0.0, axis=1))
+        until = int(contact[0]) if contact.size else len(t)
+        converged_s = band_entry(t, s["dq_hat"] - s["dq_s"], velocity_band, until) - float(t[0])
     return {
         "tracking_nrmse": _rms(err[after]) / scale if scale > 0 else float("nan"),
+        "tracking_nrmse_received": nrmse_received,
         "tracking_nrmse_free": _rms(err[free]) / scale if scale > 0 and free.any() else float("nan"),
         "tracking_max_error": float(np.max(np.abs(err[after]))) if after.any() else float("nan"),
         "velocity_rmse_observer": [_rms(c) for c in vel_err_obs.T],
         "velocity_rmse_fd": [_rms(c) for c in vel_err_fd.T],
         "acceleration_rmse_observer": [_rms(c) for c in acc_err_obs.T],
-        "observer_convergence_s": t_conv - float(t[0]),
+        "observer_gates_s": t_conv - float(t[0]),
+        "observer_convergence_s": converged_s,
         "manifold_rms": _rms(s["I_e"][active]),
         "contact_time_s": float(np.count_nonzero(np.any(s["f_e_true"] != 0.0, axis=1)) * dt),
         "hold_time_s": float(np.count_nonzero(s["hold"]) * dt),
         "max_torque_slave": float(np.max(np.abs(s["u_s"]))),
+        "chattering_rms": chatter_rms,
+        "chattering_share": chatter_share,
     }
 
 

@@ -15,6 +15,9 @@ from teleop_lab.shared.messages import MasterState, SlaveState, SlaveTruth
 # Series name -> message field (a name ending in _m is the master's, _s / _s_meas the slave's).
 MASTER_FIELDS = {"q_m": "q", "dq_m": "dq", "ddq_m": "ddq", "f_h": "f_h", "tau_h": "tau_h",
                  "tau_f": "tau_f", "f_e_echo": "f_e_echo", "u_m": "u"}
+# Which message each side acted on: the master's own seq and the slave's echo of the master seq it
+# had (what the channel really delivered, jitter and loss included).
+SEQ_FIELDS = {"seq_m": ("m", "seq"), "echo_seq_s": ("s", "echo_seq")}
 SLAVE_FIELDS = {"q_s_meas": "q", "f_e": "f_e", "q_ref": "q_ref", "dq_hat": "dq_hat",
                 "ddq_hat": "ddq_hat", "dq_fd": "dq_fd", "u_s": "u", "I_e": "I_e", "Omega": "Omega"}
 # The simulator's ground truth (SlaveTruth), which the metrics judge measurements and estimates against.
@@ -50,6 +53,9 @@ class Recorder:
         chunk |= _stack(self._m, MASTER_FIELDS)
         chunk |= _stack(self._s, SLAVE_FIELDS)
         chunk |= _truth(self._truth, self._s)
+        for name, (side, attr) in SEQ_FIELDS.items():
+            msgs = self._m if side == "m" else self._s
+            chunk[name] = np.fromiter((getattr(x, attr) for x in msgs), np.int64, len(msgs))
         for name, attr in SLAVE_FLAGS.items():
             chunk[name] = np.fromiter((getattr(s, attr) for s in self._s), bool, len(self._s))
         self._chunks.append(chunk)

@@ -12,14 +12,20 @@ from teleop_lab.shared.analysis import metrics, stability
 from teleop_lab.shared.factory import matrix
 from teleop_lab.shared.scenario import Scenario
 
+#: The band ``observer_convergence_s`` is judged in, in encoder counts per sample: 3 Δ / Ts.
+BAND_COUNTS = 3.0
+
 
 def run_metrics(scenario: Scenario, series: dict[str, np.ndarray],
                 realtime_factor: float | None = None) -> dict[str, object]:
     """The metrics of a run's series: the same for the in-process loop and a distributed lockstep
     run of the same scenario, but for ``realtime_factor`` (left out when None)."""
     n = series["q_m"].shape[1] if series["q_m"].ndim == 2 else 1
+    cpr = scenario.encoder.counts_per_rev
+    band = BAND_COUNTS * (2.0 * np.pi / cpr) / scenario.dt if cpr else None  # no encoder: no quantum to state it in
     m = metrics.compute(series, K_p=matrix(scenario.slave.K_p, n, "slave.K_p"), delay_s=scenario.channel.delay,
-                        dt=scenario.dt)
+                        dt=scenario.dt, velocity_band=band)
+    m["observer_band"] = band
     if realtime_factor is not None:
         m["realtime_factor"] = realtime_factor
     m["llewellyn"] = {k: v for k, v in stability.report_dict(scenario).items() if k in ("band_hz", "holds", "t_max_s")}

@@ -65,7 +65,7 @@ class Estimate(NamedTuple):
 class Estimator(Protocol):
     """A block with typed state and a pure step (python-control's ``update(t, x, u)`` habit)."""
 
-    def initial_state(self, y0: np.ndarray) -> Any: ...
+    def initial_state(self, y0: np.ndarray, dq0: np.ndarray | None = None) -> Any: ...
 
     def step(self, x: Any, y: np.ndarray) -> tuple[Any, Estimate]: ...
 
@@ -159,10 +159,10 @@ class SuperTwistingState:
     xtil: np.ndarray
 
 
-def _as_positions(y: np.ndarray, n: int) -> np.ndarray:
+def _as_positions(y: np.ndarray, n: int, what: str = "y0") -> np.ndarray:
     y = np.array(y, dtype=float).reshape(-1)
     if y.shape != (n,) or not np.all(np.isfinite(y)):
-        raise ValueError(f"y0 must be {n} finite positions, got {y!r}")
+        raise ValueError(f"{what} must be {n} finite values, got {y!r}")
     return y
 
 
@@ -276,11 +276,13 @@ class SuperTwistingObserver:
         """``x`` as the one array :func:`estimate` steps."""
         return np.concatenate([x.xhat, x.xtil])
 
-    def initial_state(self, y0: np.ndarray) -> SuperTwistingState:
-        """``x̂1 = y0``, everything else zero."""
-        xhat = np.zeros((3, self.n))
+    def initial_state(self, y0: np.ndarray, dq0: np.ndarray | None = None) -> SuperTwistingState:
+        """``x̂1 = y0``; the velocity estimates ``x̂2 = x̃2 = dq0`` (zero if None); the rest zero."""
+        xhat, xtil = np.zeros((3, self.n)), np.zeros((3, self.n))
         xhat[0] = _as_positions(y0, self.n)
-        return SuperTwistingState(_frozen(xhat), _frozen(np.zeros((3, self.n))))
+        if dq0 is not None:
+            xhat[1] = xtil[0] = _as_positions(dq0, self.n, "dq0")
+        return SuperTwistingState(_frozen(xhat), _frozen(xtil))
 
     def step(self, x: SuperTwistingState, y: np.ndarray) -> tuple[SuperTwistingState, Estimate]:
         """Advance one sample ``dt`` with the new position measurement ``y`` (shape ``(n,)``).
@@ -341,10 +343,11 @@ class FiniteDifferenceEstimator:
         """``x`` as the one array :func:`estimate` steps."""
         return np.stack([x.y, x.dq, x.ddq])
 
-    def initial_state(self, y0: np.ndarray) -> FiniteDifferenceState:
-        """At rest at ``y0``."""
+    def initial_state(self, y0: np.ndarray, dq0: np.ndarray | None = None) -> FiniteDifferenceState:
+        """At ``y0``, the filtered velocity ``dq0`` (zero if None), no acceleration."""
         y = _as_positions(y0, self.n)
-        return FiniteDifferenceState(_frozen(y), _frozen(np.zeros(self.n)), _frozen(np.zeros(self.n)))
+        dq = np.zeros(self.n) if dq0 is None else _as_positions(dq0, self.n, "dq0")
+        return FiniteDifferenceState(_frozen(y), _frozen(dq), _frozen(np.zeros(self.n)))
 
     def step(self, x: FiniteDifferenceState, y: np.ndarray) -> tuple[FiniteDifferenceState, Estimate]:
         """Advance one sample with the new measurement ``y``. Pure."""

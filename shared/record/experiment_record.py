@@ -4,8 +4,9 @@
 record's ``/master/state`` and ``/slave/state`` hold them whole: the same messages, field for
 field, that a lockstep run of the services publishes (``seq`` is the tick, ``t_send`` the
 simulated time). A run that kept only its series (a sweep's) has its messages rebuilt from them,
-with every field the series hold (floats exact); what they do not keep is not invented: the
-``echo_*`` fields are the "none" defaults (-1/null), the energy and wave fields empty. There are
+with every field the series hold (floats exact, and the slave's ``echo_seq``); what they do not
+keep is not invented: the other ``echo_*`` fields are the "none" defaults (-1/null), the energy and
+wave fields empty. There are
 no ``/link/*`` channels (the in-process channel is a delay line whose output the slave's
 ``q_ref`` already shows).
 """
@@ -68,7 +69,7 @@ def write_experiment_record(result: Result, path: str | Path) -> Path:
         w.metadata("teleop", record_info("experiment", dt=sc.dt, steps=len(s.get("t", ())),
                                          note="every message of the run: seq = tick, t_send = simulated time"
                                          if kept is not None else "messages rebuilt from the run's series: "
-                                         "seq = tick, t_send = simulated time, echo_* not kept"))
+                                         "seq = tick, t_send = simulated time, echo_seq kept, other echo_* not"))
         scenario_metadata(w, sc)
         w.metadata("versions", versions())
         w.metadata("hosts", hosts("experiment"))
@@ -91,6 +92,8 @@ def write_experiment_record(result: Result, path: str | Path) -> Path:
         scols = {f: s[name].tolist() for name, f in SLAVE_FIELDS.items()}
         scols |= {f: s[name].tolist() for name, f in SLAVE_FLAGS.items()}
         tcols = {f: s[name].tolist() for name, f in TRUTH_FIELDS.items()}
+        if "echo_seq_s" in s:  # which master message the slave acted on: the "received" tracking needs it
+            scols["echo_seq"] = s["echo_seq_s"].tolist()
         for k, tk in enumerate(t):
             ns = round(tk * 1e9)
             mm = MasterState(seq=k, t_send=tk, **{f: c[k] for f, c in mcols.items()})

@@ -126,6 +126,7 @@ def _live_report(rec: Record) -> tuple[dict[str, Any], dict[str, np.ndarray], di
     n = series["q_ref"].shape[1]
     judged = dict(series)
     judged["q_m"] = series["q_ref"]  # q_ref = K_p q_m^d: already delayed and scaled
+    judged.pop("seq_m", None)  # the master's seqs no longer index q_m: no "received" reference
     m = metrics.compute(judged, K_p=np.eye(n), delay_s=0.0, dt=dt)
     channel = rec.metadata.get("channel", {})
     delay = rec.meta("channel", "delay_s")

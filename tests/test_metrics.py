@@ -1,0 +1,92 @@
+"""The metrics measure what their names say: identities on series built for the purpose, and on runs."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from teleop_lab.shared.analysis import metrics as M
+from teleop_lab.shared.experiment import run
+from teleop_lab.shared.scenario import load
+
+DT = 1e-3
+
+
+def _series(n: int, q_m: np.ndarray, q_s: np.ndarray, echo: np.ndarray, u: np.ndarray) -> dict[str, np.ndarray]:
+    """The series compute() reads, with the rest at rest."""
+    z = np.zeros((n, q_m.shape[1]))
+    return {"t": np.arange(n) * DT, "q_m": q_m, "q_s": q_s, "seq_m": np.arange(n), "echo_seq_s": echo,
+            "f_e_true": z, "observer_converged": np.ones(n, bool), "hold": np.zeros(n, bool),
+            "dq_hat": z, "dq_s": z, "dq_fd": z, "ddq_hat": z, "ddq_s": z, "I_e": z, "u_s": u}
+
+
+def test_tracking_received_follows_the_delay_each_message_had() -> None:
+    """A slave exactly on the master message it had, under a delay that jitters from 50 to 150 ms:
+    no error against what it received, an error against the nominal 50 ms shift."""
+    n = 4000
+    rng = np.random.default_rng(1)
+    q_m = np.sin(2 * np.pi * 0.5 * np.arange(n) * DT)[:, None] * [1.0, 0.5]
+    age = rng.integers(50, 151, n)
+    echo = np.maximum.accumulate(np.arange(n) - age)  # newest arrived wins: never goes back
+    echo[echo < 0] = -1
+    q_s = np.where((echo >= 0)[:, None], q_m[np.maximum(echo, 0)], 0.0)
+    m = M.compute(_series(n, q_m, q_s, echo, np.zeros((n, 2))), K_p=np.eye(2), delay_s=0.05, dt=DT)
+    assert m["tracking_nrmse_received"] == 0.0
+    assert m["tracking_nrmse"] > 0.02  # the extra 0-100 ms of age, counted as error
+    # Without the seqs (a live record's judged series) it says nothing rather than something wrong.
+    s = _series(n, q_m, q_s, echo, np.zeros((n, 2)))
+    del s["seq_m"]
+    assert np.isnan(M.compute(s, K_p=np.eye(2), delay_s=0.05, dt=DT)["tracking_nrmse_received"])
+
+
+def test_chattering_is_the_switching_part_of_the_torque() -> None:
+    n = 6000
+    t = np.arange(n) * DT
+    slow = 0.3 * np.sin(2 * np.pi * 0.5 * t)
+    switching = 0.1 * np.sign(np.sin(2 * np.pi * 250 * t + 0.1))  # ±0.1 N m at 250 Hz
+    u = np.column_stack((slow, slow + switching))
+    rms, share = M.chattering(u, t >= 1.0, DT)
+    assert rms[0] < 1e-3  # a 0.5 Hz motion is slow against 50 ms
+    assert abs(rms[1] - 0.1) < 0.002
+    slow_rms = 0.3 / np.sqrt(2)
+    assert abs(share[1] - 0.1 / np.hypot(0.1, slow_rms)) < 0.01 and share[0] < 0.005
+    assert all(0.0 <= x <= 1.0 for x in share)
+
+
+def test_on_a_run_received_tracking_is_nominal_tracking_for_a_constant_delay_and_not_with_jitter() -> None:
+    sc = load("paper-2dof-sine", {"duration": 3.0})
+    m = run(scenario=sc).metrics
+    assert m["tracking_nrmse_received"] == m["tracking_nrmse"]  # every message exactly T old
+    jittered = run(scenario=load("paper-2dof-sine", {"duration": 3.0, "channel.jitter": 0.1})).metrics
+    assert jittered["tracking_nrmse_received"] < jittered["tracking_nrmse"]
+    assert len(m["chattering_rms"]) == 2 and all(0.0 <= x <= 1.0 for x in m["chattering_share"])
+
+
+def test_convergence_is_when_the_error_enters_its_band_for_good() -> None:
+    t = np.arange(3000) * DT
+    tau, band = 0.1, 0.01
+    err = np.exp(-t / tau)[:, None] * [1.0, -0.5]  # the first joint's is the slower to enter
+    assert abs(M.band_entry(t, err, band, len(t)) - tau * np.log(1.0 / band)) <= DT
+    err[2000, 1] = 0.02  # one excursion later: it entered for good only after it
+    assert M.band_entry(t, err, band, len(t)) == t[2001]
+    assert M.band_entry(t, err, band, 1500) < t[2000]  # judged up to a first contact at 1.5 s
+    assert M.band_entry(t, np.zeros((3000, 2)), band, len(t)) == 0.0
+
+
+def test_an_observer_started_off_the_truth_converges_and_the_metric_says_when() -> None:
+    """From a 1 rad/s initial error (``observer.initial_error``): the first estimate starts there,
+    the error enters the 3-count band within the run, and a form that never gets there (the
+    paper's explicit discretisation on this encoder) reads the run's length."""
+    sc = load("paper-2dof-sine", {"duration": 2.0, "observer.initial_error": [1.0, -1.0]})
+    r = run(scenario=sc)
+    m, s = r.metrics, r.series
+    band = 3 * (2 * np.pi / sc.encoder.counts_per_rev) / sc.dt
+    assert m["observer_band"] == band and m["observer_gates_s"] > 0
+    assert (np.sign(s["dq_hat"][0]) == [1.0, -1.0]).all()  # the first estimate is on the initial error's side
+    assert (np.abs(s["dq_hat"][0] - s["dq_s"][0]) > band).all()
+    k = int(round(m["observer_convergence_s"] / sc.dt))
+    assert 0 < k < len(s["t"]) - 1
+    err = np.abs(s["dq_hat"] - s["dq_s"])
+    assert (err[k:] <= band).all() and (err[k - 1] > band).any()  # in for good from k, out just before
+    explicit = run(scenario=load("paper-2dof-sine", {"duration": 2.0, "observer.initial_error": [1.0, -1.0],
+                                                      "observer.discretization": "explicit"})).metrics
+    assert explicit["observer_convergence_s"] == 2.0 - sc.dt
