@@ -6,8 +6,10 @@ after it, unchanged. So, unless ``NUMBA_CACHE_DIR`` is set (the Docker image set
 never change), the compiled code is cached under a folder named by a hash of every source file it
 can be made of (``~/.cache/teleop-lab/numba/<hash>``: the site step, the blocks and what they
 import from this package): a change to one of them means a new folder and a fresh compile; a change
-elsewhere (the scenario loader, the CLI) keeps the cache. This runs before any module here
-imports numba, which reads the variable then.
+elsewhere (the scenario loader, the CLI) keeps the cache. Inside that folder each module is filed
+by its folder in the package, not by its absolute path (:mod:`teleop_lab.shared.numba_cache`), so
+another checkout or a fresh clone of the same sources loads what this one compiled. This runs before
+any module here imports numba, which reads the variables then.
 """
 
 from __future__ import annotations
@@ -20,6 +22,9 @@ from pathlib import Path
 #: Where compiled code lives: the site step and the blocks; the hash also takes in every module of
 #: this package that they import (transitively), since numba freezes the globals it reads from them.
 _COMPILED = ("site_step.py", "blocks/*.py")
+#: ``NUMBA_CACHE_LOCATOR_CLASSES``: the package's locator first, then numba's own (by their names).
+_LOCATORS = ("teleop_lab.shared.numba_cache.PackageTreeLocator,UserProvidedCacheLocator,InTreeCacheLocator,"
+             "UserWideCacheLocator,IPythonCacheLocator,ZipCacheLocator")
 _IMPORT = re.compile(r"^\s*from teleop_lab\.shared(?:\.([\w.]+))? import ([\w, ]+)", re.M)
 
 
@@ -50,6 +55,7 @@ def _numba_cache_dir() -> None:
         digest.update(path.relative_to(here).as_posix().encode())
         digest.update(path.read_bytes())
     os.environ["NUMBA_CACHE_DIR"] = str(Path.home() / ".cache" / "teleop-lab" / "numba" / digest.hexdigest()[:16])
+    os.environ.setdefault("NUMBA_CACHE_LOCATOR_CLASSES", _LOCATORS)
 
 
 _numba_cache_dir()

@@ -10,10 +10,25 @@ import pytest
 import zenoh
 
 from teleop_lab.shared.loop import warm_up
+from tests.harness.docker import BUILD
 from tests.harness.web import two_sessions
 
 ROOT = Path(__file__).resolve().parents[1]
 ARTIFACTS = ROOT / "tests" / "artifacts"
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Tests marked ``docker`` run last, and the image they need is built meanwhile.
+
+    The build (minutes, cold) then overlaps every other test instead of holding the first compose
+    test; the order of the other tests is unchanged.
+    """
+    docker = [item for item in items if item.get_closest_marker("docker")]
+    if not docker or config.option.collectonly:
+        return
+    items[:] = [item for item in items if not item.get_closest_marker("docker")] + docker
+    if BUILD.start():
+        print(f"\nbuilding the test image in the background for the {len(docker)} docker test(s), run last")
 
 
 @pytest.fixture(scope="session", autouse=True)

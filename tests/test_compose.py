@@ -22,10 +22,8 @@ from __future__ import annotations
 
 import base64
 import contextlib
-import hashlib
 import json
 import os
-import shutil
 import subprocess
 import sys
 import time
@@ -35,6 +33,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.harness.docker import BUILD, compose_command, docker_engine
+from tests.harness.docker import run as _run
 from tests.harness.net import free_port
 from tests.harness.sites import (
     DELAY,
@@ -52,104 +52,10 @@ from tests.harness.sites import (
 )
 
 ROOT = Path(__file__).resolve().parents[1]
-OFFICIAL_BASE = "python:3.11-slim"
-LOCAL_BASE = "teleop-base:bookworm"
-IMAGE_REPO = "teleop-lab"
 # The channel of the compose run: jittered and lossy, drawn by the proxy from the scenario's seed
 # (its --scenario), so that the run is still the in-process experiment's, bit for bit. The network
 # namespaces' run (tests/test_netns.py) keeps a constant delay: the two cover both.
 JITTER, LOSS = 0.02, 0.05
-
-
-# ---------------------------------------------------------------------------------------------
-# Docker plumbing.
-
-def _run(argv: list[str], *, timeout: float = 120, env: dict[str, str] | None = None,
-         check: bool = True) -> subprocess.CompletedProcess:
-    p = subprocess.run(argv, capture_output=True, text=True, timeout=timeout, env=env)
-    if check and p.returncode != 0:
-        raise AssertionError(f"{' '.join(argv[:6])}... failed ({p.returncode}):\n"
-                             f"{p.stdout[-3000:]}\n{p.stderr[-3000:]}")
-    return p
-
-
-def docker_engine() -> str | None:
-    """None if a Docker engine answers, else why not."""
-    if shutil.which("docker") is None:
-        return "no docker client on PATH"
-    try:
-        p = subprocess.run(["docker", "info", "--format", "{{.ServerVersion}}"], capture_output=True, text=True,
-                           timeout=30)
-    except subprocess.TimeoutExpired:
-        return "docker info did not answer within 30 s"
-    if p.returncode != 0 or not p.stdout.strip():
-        return f"docker info: no engine answers ({(p.stderr or p.stdout).strip()[:300]})"
-    return None
-
-
-def compose_command() -> list[str] | None:
-    for cmd in (["docker", "compose"], ["docker-compose"]):
-        if shutil.which(cmd[0]) and subprocess.run([*cmd, "version"], capture_output=True).returncode == 0:
-            return cmd
-    return None
-
-
-def image_exists(tag: str) -> bool:
-    return subprocess.run(["docker", "image", "inspect", tag], capture_output=True).returncode == 0
-
-
-def base_image() -> str:
-    """The official slim image if here or pullable, else the local Debian base (made if missing)."""
-    if os.environ.get("TELEOP_BASE_IMAGE"):
-        return os.environ["TELEOP_BASE_IMAGE"]
-    for tag in (OFFICIAL_BASE, LOCAL_BASE):
-        if image_exists(tag):
-            break
-    else:
-        pulled = subprocess.run(["docker", "pull", OFFICIAL_BASE], capture_output=True, text=True, timeout=300)
-        if pulled.returncode == 0:
-            return OFFICIAL_BASE
-        print(f"no registry ({pulled.stderr.strip()[:200]}): making {LOCAL_BASE} from Debian's packages")
-        tag = LOCAL_BASE
-    if tag == LOCAL_BASE:
-        # Also refreshes the wheel folder (skipped when its stamp matches the dependencies).
-        _run(["bash", str(ROOT / "scripts" / "make-base-image.sh")], timeout=1800)
-    return tag
-
-
-BUILD_INPUTS = ["Dockerfile", ".dockerignore", "pyproject.toml", "README.md", "docker/wheels/.stamp"]
-BUILD_DIRS = ["shared", "master_app", "slave_app", "netem", "web"]
-
-
-def source_digest(base: str) -> str:
-    """A digest of what goes into the image: an unchanged tree reuses the image without a build."""
-    h = hashlib.sha256(_run(["docker", "image", "inspect", "-f", "{{.Id}}", base]).stdout.encode())
-    files = [ROOT / f for f in BUILD_INPUTS] + sorted(
-        p for d in BUILD_DIRS for p in (ROOT / d).rglob("*")
-        if p.is_file() and "__pycache__" not in p.parts and p.suffix not in (".pyc", ".nbi", ".nbc"))
-    for p in files:
-        if p.exists():
-            h.update(str(p.relative_to(ROOT)).encode() + b"\0" + p.read_bytes() + b"\0")
-    return h.hexdigest()[:12]
-
-
-def build_image() -> str:
-    if os.environ.get("TELEOP_TEST_IMAGE"):  # an image built beforehand, e.g. by `docker compose build`
-        return os.environ["TELEOP_TEST_IMAGE"]
-    base = base_image()
-    tag = f"{IMAGE_REPO}:test-{source_digest(base)}"
-    if image_exists(tag):
-        print(f"image {tag} is up to date (base {base}): no build")
-        return tag
-    t0 = time.monotonic()
-    _run(["docker", "build", "--build-arg", f"BASE_IMAGE={base}", "-t", tag, str(ROOT)], timeout=3000)
-    print(f"built {tag} on {base} in {time.monotonic() - t0:.0f} s")
-    # Older test images of this repository only take disk space now.
-    old = _run(["docker", "image", "ls", IMAGE_REPO, "--format", "{{.Repository}}:{{.Tag}}"]).stdout.split()
-    stale = [t for t in old if t.startswith(f"{IMAGE_REPO}:test-") and t != tag]
-    if stale:
-        _run(["docker", "rmi", *stale], check=False)
-    return tag
 
 
 @dataclass
@@ -206,7 +112,7 @@ def compose_up(files: list[str], extra_env: dict[str, str] | None = None) -> Ite
     if cmd is None:
         pytest.skip("a Docker engine answers but neither `docker compose` nor `docker-compose` is installed")
     t0 = time.monotonic()
-    image = build_image()
+    image = BUILD.image()  # started with the session (tests/conftest.py), in the background
     t_build = time.monotonic() - t0
     project = f"teleop-test-{os.getpid()}-{int(time.time()) % 100000}"
     env = {**os.environ, "COMPOSE_PROJECT_NAME": project, "TELEOP_IMAGE": image, "TELEOP_DELAY": str(DELAY),
@@ -219,7 +125,8 @@ def compose_up(files: list[str], extra_env: dict[str, str] | None = None) -> Ite
     try:
         st("up", "-d", "--no-build", *services, timeout=900)
         t_up = st.wait_healthy()
-        print(f"image ready in {t_build:.0f} s; stack {project} healthy {t_up:.0f} s after up")
+        print(f"image ready {t_build:.0f} s after the fixture asked (the build took {BUILD.seconds:.0f} s); "
+              f"stack {project} healthy {t_up:.0f} s after up")
         yield st
     except BaseException:
         print(st("logs", "--no-color", "--tail", "40", check=False).stdout[-8000:], file=sys.stderr)
@@ -237,8 +144,10 @@ def stack() -> Iterator[Stack]:
         yield st
 
 
-# Cold (no image in the engine), the fixture debootstraps a base and builds the image: 3-5 min here,
-# so the run's 15-min bound per test (pyproject.toml) would be short on a host a few times slower.
+# Cold (no image in the engine), the session's background build debootstraps a base and builds the
+# image: 3-7 min here; a test run with this test alone waits for all of it, so the run's 15-min
+# bound per test (pyproject.toml) would be short on a host a few times slower.
+@pytest.mark.docker
 @pytest.mark.timeout(1800)
 def test_compose_two_sites_through_netem(stack: Stack) -> None:
     t0 = time.monotonic()
@@ -291,6 +200,7 @@ def stranger(stack: Stack, image: str, network: str, spec: dict, mounts: list[tu
                  "--entrypoint", "python3", image, "-c", PROBE, json.dumps(spec)], timeout=120, check=False)
 
 
+@pytest.mark.docker
 @pytest.mark.timeout(1800)
 def test_secure_compose_tracks_over_mtls_and_strangers_cannot_publish_to_the_slave(
         secure_stack: tuple[Stack, Path]) -> None:

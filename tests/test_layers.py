@@ -4,7 +4,11 @@ import, lazy or under ``TYPE_CHECKING`` included, closes a cycle (docs/architect
 from __future__ import annotations
 
 import ast
+import os
 import re
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -179,3 +183,29 @@ def test_the_compile_cache_key_covers_what_compiled_code_imports() -> None:
     hashed = {p.resolve() for p in shared._compiled_sources(Path(shared.__file__).resolve().parent)}
     assert {known[n].resolve() for n in closure} <= hashed, "modules compiled code imports, missing from the key"
     assert here / "scenario.py" not in hashed and here / "cli" / "demo.py" not in hashed
+
+
+def test_a_copy_of_the_sources_elsewhere_loads_the_compiled_steps(tmp_path: Path) -> None:
+    """The compiled code is filed by the package-relative folder of its source, so a second checkout
+    of the same sources (a fresh clone, a worktree) loads it; a file outside the package is left to
+    numba's own locators. (A changed source gets another cache folder: the test above.)"""
+    from teleop_lab.shared import numba_cache, site_step
+    from teleop_lab.shared.loop import warm_up
+
+    here = ROOT / "shared"
+    other = tmp_path / "clone" / "teleop_lab" / "shared"
+    assert numba_cache.package_subpath(here / "site_step.py") == "tree"
+    assert numba_cache.package_subpath(here / "blocks" / "ismc.py") == str(Path("tree", "blocks"))
+    assert numba_cache.package_subpath(other / "blocks" / "ismc.py", root=other) == str(Path("tree", "blocks"))
+    assert numba_cache.package_subpath(tmp_path / "elsewhere.py") is None
+    warm_up()  # compiled (or loaded) here
+    assert type(site_step.master_tick._cache._impl._locator).__name__ == "PackageTreeLocator"
+    shutil.copytree(here, other, ignore=shutil.ignore_patterns("__pycache__"))
+    code = ("import teleop_lab.shared.site_step as s; from teleop_lab.shared.loop import warm_up; "
+            "print(s.__file__, warm_up()[1])")
+    env = {**os.environ, "PYTHONPATH": str(tmp_path / "clone")}
+    env.pop("NUMBA_CACHE_DIR", None), env.pop("NUMBA_CACHE_LOCATOR_CLASSES", None)  # chosen by the copy itself
+    out = subprocess.run([sys.executable, "-c", code], env=env, cwd=tmp_path, capture_output=True, text=True,
+                         timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == [str(other / "site_step.py"), "False"], out.stdout  # loaded, not compiled

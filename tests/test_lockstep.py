@@ -45,6 +45,10 @@ def test_the_matrix_covers_every_scenario_and_controller() -> None:
     assert any(c.load().channel.delay == 0 for c in CASES) and any(c.load().channel.loss > 0 for c in CASES)
 
 
+# The first case's set-up runs the whole matrix (156 s here, idle): on a host several times slower,
+# or one shared with other work, the 15-min bound per test (pyproject.toml) would be short. A run
+# itself is given up only when it makes no progress for two minutes (tests/harness/lockstep.py).
+@pytest.mark.timeout(2400)
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
 def test_distributed_lockstep_equals_in_process(runs: dict[Case, lockstep.Run], case: Case) -> None:
     run = runs[case]

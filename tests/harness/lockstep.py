@@ -73,16 +73,29 @@ class Run:
     procs: list[subprocess.Popen] = field(default_factory=list)
     subs: list[zenoh.Subscriber] = field(default_factory=list)
     error: str = ""
+    started: float = field(default_factory=time.monotonic)
+    progress: tuple[int, float] = (0, 0.0)  # (messages seen, when that count was first seen)
 
     def done(self) -> bool:
         return len(self.master) >= self.steps and len(self.slave) >= self.steps
 
+    def stalled(self, now: float, stall_s: float) -> bool:
+        """No new message for ``stall_s`` (wall clock; since the start while none came)."""
+        count = len(self.master) + len(self.slave)
+        if count != self.progress[0] or self.progress[1] == 0.0:
+            self.progress = (count, now if count else self.started)
+        return now - self.progress[1] > stall_s
+
 
 def run_cases(session: zenoh.Session, endpoint: str, cases: list[Case], log_dir: Path, *, parallel: int = 3,
-              timeout_s: float = 300.0) -> dict[Case, Run]:
-    """Run every case in lockstep (``parallel`` at a time) and return what each published."""
+              stall_s: float = 120.0) -> dict[Case, Run]:
+    """Run every case in lockstep (``parallel`` at a time) and return what each published.
+
+    A run is given up (its ``error`` says how far it got) only when one of its processes exits or
+    no message of it came for ``stall_s`` of wall time: a slow host makes the matrix slower, never
+    red (the services' start-up is counted in that span: imports and the compiled steps' load).
+    """
     pending, running, finished = list(cases), [], {}
-    end = time.monotonic() + timeout_s
     i = 0
     while pending or running:
         while pending and len(running) < parallel:
@@ -91,12 +104,13 @@ def run_cases(session: zenoh.Session, endpoint: str, cases: list[Case], log_dir:
             i += 1
             running.append(run)
         time.sleep(0.05)
+        now = time.monotonic()
         for run in list(running):
             dead = [p for p in run.procs if p.poll() is not None]
-            if run.done() or dead or time.monotonic() > end:
+            if run.done() or dead or run.stalled(now, stall_s):
                 if not run.done():
-                    run.error = (f"{len(run.master)}/{run.steps} master and {len(run.slave)} slave messages; "
-                                 f"exited: {[p.args[3] for p in dead]}")
+                    why = f"exited: {[p.args[3] for p in dead]}" if dead else f"no message for {stall_s:g} s"
+                    run.error = f"{len(run.master)}/{run.steps} master and {len(run.slave)} slave messages; {why}"
                 for p in run.procs:
                     procs.stop(p)
                 for s in run.subs:
