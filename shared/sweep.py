@@ -25,20 +25,20 @@ from __future__ import annotations
 import csv
 import json
 import math
-import multiprocessing as mp
 import os
 import sys
-from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+import tempfile
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 from tqdm import tqdm
 
-from teleop_lab.shared import experiment
+from teleop_lab.shared import dispatch, experiment
 from teleop_lab.shared.analysis import metrics as M
-from teleop_lab.shared.analysis import stability
+from teleop_lab.shared.analysis import seedstats, stability
 from teleop_lab.shared.analysis.series import Recorder
 from teleop_lab.shared.blocks import pd_controller
 from teleop_lab.shared.factory import CONTROLLERS, base_dir, force_scale, make_robot, matrix, pd_params
@@ -53,11 +53,6 @@ if TYPE_CHECKING:
 # The comparison needs a few fields beyond the experiment's series (shared.analysis.series).
 EXTRA_MASTER = {"tau_port_m": "tau_port", "f_fb": "f_fb", "e_in_m": "e_in", "e_out_m": "e_out"}
 EXTRA_SLAVE = {"tau_port_s": "tau_port", "e_in_s": "e_in", "e_out_s": "e_out"}
-
-COLUMNS = ["scenario", "controller", "delay_s", "seed", "stable", "ref_nrmse", "ref_rmse", "ref_max_error",
-           "tracking_nrmse", "tracking_nrmse_free", "tracking_rmse", "tracking_max_error", "force_rmse",
-           "force_nrmse", "drift",
-           "energy_final", "energy_min", "max_torque_slave", "slave_velocity_max", "error"]
 
 COLORS = {"ismc": "tab:red", "ismc-fd": "tab:orange", "pd": "tab:blue", "wave": "tab:green", "tdpa": "tab:purple"}
 
@@ -114,24 +109,48 @@ def run_case(scenario: Scenario, reference: dict[str, np.ndarray] | None = None)
 
 # --- the grid ------------------------------------------------------------------------------------
 
+# Every axis of a study; a row names all of them. A cell is every axis but the seed.
+AXES = ["scenario", "controller", "delay_s", "jitter_s", "loss", "mass_mismatch", "seed"]
+CELL = [a for a in AXES if a != "seed"]
+METRICS = ["ref_nrmse", "ref_rmse", "ref_max_error", "tracking_nrmse", "tracking_nrmse_free", "tracking_rmse",
+           "tracking_max_error", "force_rmse", "force_nrmse", "drift", "energy_final", "energy_min",
+           "max_torque_slave", "slave_velocity_max"]
+# status: ok, diverged (the run stopped on a non-finite value: error says where) or failed (the
+# case raised, lost its worker or passed its deadline, twice: error says why).
+COLUMNS = [*AXES, "status", "stable", *METRICS, "error"]
+CASE_TIMEOUT_S = 600.0  # a case's deadline from its submission (--case-timeout)
+
 
 @dataclass(frozen=True)
 class Task:
+    """One case of the grid: every axis' value (the scenario's own where an axis was not given)."""
+
     scenario: str
     controller: str
     delay: float
     seed: int
-    duration: float | None
-    record_dir: str | None = None  # where each run's record.mcap and metrics.json go (None: nowhere)
+    duration: float | None = None
+    jitter: float = 0.0
+    loss: float = 0.0
+    mass_mismatch: float = 0.0
 
     @property
     def name(self) -> str:
-        """The run's folder name under ``runs/``."""
-        return f"{self.controller}_T{self.delay:g}_seed{self.seed}"
+        """The run's folder name under ``runs/`` (jitter, loss and mass mismatch only where not 0)."""
+        extra = "".join(f"_{tag}{v:g}" for tag, v in (("J", self.jitter), ("L", self.loss),
+                                                       ("M", self.mass_mismatch)) if v)
+        return f"{self.controller}_T{self.delay:g}{extra}_seed{self.seed}"
+
+    @property
+    def reference(self) -> Task:
+        """The delay-free run this case is judged against: no delay, no jitter, no loss."""
+        return replace(self, delay=0.0, jitter=0.0, loss=0.0)
 
 
 def _scenario_of(task: Task) -> Scenario:
-    over: dict[str, object] = {"controller": task.controller, "channel.delay": task.delay, "seed": task.seed}
+    over: dict[str, object] = {"controller": task.controller, "channel.delay": task.delay, "seed": task.seed,
+                               "channel.jitter": task.jitter, "channel.loss": task.loss,
+                               "slave.mass_mismatch": task.mass_mismatch}
     if task.duration is not None:
         over["duration"] = task.duration
     return load(task.scenario, over)
@@ -141,13 +160,21 @@ def _row(task: Task, res: Result) -> dict[str, object]:
     m = res.metrics
     v_lim = float(np.min(res.scenario.slave.velocity_limit))
     stable = not res.error and float(m.get("slave_velocity_max", math.inf)) < v_lim
-    row: dict[str, object] = {"scenario": task.scenario, "controller": task.controller, "delay_s": task.delay,
-                              "seed": task.seed, "stable": stable, "error": res.error}
-    for key in COLUMNS:
-        if key not in row:
-            v = m.get(key, float("nan"))
-            row[key] = float(v) if isinstance(v, int | float | np.floating) else float("nan")
+    row = _axes(task) | {"status": "diverged" if res.error else "ok", "stable": stable, "error": res.error}
+    for key in METRICS:
+        v = m.get(key, float("nan"))
+        row[key] = float(v) if isinstance(v, int | float | np.floating) else float("nan")
     return row
+
+
+def _axes(task: Task) -> dict[str, object]:
+    return {"scenario": task.scenario, "controller": task.controller, "delay_s": task.delay,
+            "jitter_s": task.jitter, "loss": task.loss, "mass_mismatch": task.mass_mismatch, "seed": task.seed}
+
+
+def _failed_row(task: Task, attempts: int, reason: str) -> dict[str, object]:
+    return _axes(task) | {"status": "failed", "stable": False, "error": f"failed {attempts} times: {reason}",
+                          **dict.fromkeys(METRICS, float("nan"))}
 
 
 def write_run(res: Result, folder: Path) -> Path:
@@ -164,64 +191,176 @@ def write_run(res: Result, folder: Path) -> Path:
     return folder / "record.mcap"
 
 
-def _finish(task: Task, res: Result) -> None:
-    if task.record_dir is not None:
-        write_run(res, Path(task.record_dir) / task.name)
+@dataclass(frozen=True)
+class Job:
+    """What a worker gets: the case, its scenario (loaded by the client: a worker needs no scenario
+    file), the reference run's series it is judged against, and whether to return its record."""
+
+    task: Task
+    scenario: Scenario
+    reference: dict[str, np.ndarray] | None
+    record: bool
 
 
-def _work_reference(task: Task) -> tuple[Task, dict[str, object], dict[str, np.ndarray] | None]:
-    res = run_case(_scenario_of(task))
-    _finish(task, res)
-    return task, _row(task, res), None if res.error else {"q_s": res.series["q_s"], "t": res.series["t"]}
+def work(job: Job) -> dict[str, object]:
+    """Run one case on a worker: its row, the series a delayed case needs (a reference's), and
+    its ``record.mcap`` bytes and ``metrics.json`` text (``None`` without ``job.record``)."""
+    res = run_case(job.scenario, job.reference)
+    out: dict[str, object] = {"row": _row(job.task, res), "series": None, "record": None, "metrics": None}
+    if job.task.delay == 0.0 and not res.error:
+        out["series"] = {"q_s": res.series["q_s"], "t": res.series["t"]}
+    if job.record:
+        # Through a private folder of the worker's: the client writes the run's files, not the worker.
+        with tempfile.TemporaryDirectory(prefix="teleop-sweep-") as tmp:
+            path = write_run(res, Path(tmp))
+            out["record"] = path.read_bytes()
+            out["metrics"] = (Path(tmp) / "metrics.json").read_text()
+    return out
 
 
-def _work_delayed(args: tuple[Task, dict[str, np.ndarray] | None]) -> tuple[Task, dict[str, object], None]:
-    task, ref = args
-    res = run_case(_scenario_of(task), ref)
-    _finish(task, res)
-    return task, _row(task, res), None
+@dataclass
+class Grid:
+    """The cases of a sweep: the ``T = 0`` references and, per reference, its delayed cases."""
+
+    references: list[Task]
+    delayed: dict[Task, list[Task]]
+    scenarios: list[str]
+
+    @property
+    def size(self) -> int:
+        return len(self.references) + sum(len(v) for v in self.delayed.values())
 
 
-def run_grid(scenario: str, controllers: Sequence[str], delays: Sequence[float], seeds: Sequence[int],
-             duration: float | None = None, jobs: int | None = None, progress: bool = True,
-             record_dir: Path | None = None) -> list[dict[str, object]]:
-    """All rows of the grid (the ``T = 0`` reference runs included), sorted.
+def make_grid(scenarios: Sequence[str], controllers: Sequence[str], delays: Sequence[float], seeds: Sequence[int],
+              duration: float | None = None, jitters: Sequence[float] | None = None,
+              losses: Sequence[float] | None = None, mass_mismatches: Sequence[float] | None = None) -> Grid:
+    """Every case of the axes given (``None``: that axis at the scenario's own value).
+
+    Each ``(scenario, controller, mass mismatch, seed)`` has one reference (``T = 0``, no jitter,
+    no loss); each delay ``> 0`` runs with every jitter and loss.
+
+    Raises:
+        ScenarioError: A scenario or an axis value the scenario does not accept.
+    """
+    refs: list[Task] = []
+    delayed: dict[Task, list[Task]] = {}
+    for name in scenarios:
+        sc = load(name)
+        js = [float(v) for v in (jitters if jitters is not None else [sc.channel.jitter])]
+        ls = [float(v) for v in (losses if losses is not None else [sc.channel.loss])]
+        ms = [float(v) for v in (mass_mismatches if mass_mismatches is not None else [sc.slave.mass_mismatch])]
+        for c in controllers:
+            for mm in ms:
+                for s in seeds:
+                    ref = Task(name, c, 0.0, int(s), duration, 0.0, 0.0, mm)
+                    refs.append(ref)
+                    delayed[ref] = [replace(ref, delay=float(d), jitter=j, loss=lo)
+                                    for d in delays if d > 0 for j in js for lo in ls]
+    # Every value checked here, once per distinct case but the seed: a bad one fails before anything runs.
+    for t in {replace(t, seed=0) for t in [*refs, *(d for v in delayed.values() for d in v)]}:
+        _scenario_of(t)
+    return Grid(refs, delayed, list(scenarios))
+
+
+@dataclass
+class SweepResult:
+    """The rows of a sweep (sorted by every axis) and how its cases went."""
+
+    rows: list[dict[str, object]]
+    retried: dict[str, list[str]] = field(default_factory=dict)  # case -> the reason of each failed attempt
+    failed: list[str] = field(default_factory=list)
+    dashboard: str = ""
+
+
+def _where(grid: Grid, task: Task) -> str:
+    # One scenario: runs/<name>; several: runs/<scenario>/<name> (the names would collide).
+    return task.name if len(grid.scenarios) == 1 else f"{Path(task.scenario).stem}/{task.name}"
+
+
+def run_sweep(grid: Grid, backend: dispatch.Backend, progress: bool = True, record_dir: Path | None = None,
+              timeout: float = CASE_TIMEOUT_S) -> SweepResult:
+    """Run ``grid`` on ``backend``; rows sorted by every axis, whatever order the cases finished in.
 
     With ``record_dir``, each run's ``record.mcap`` and ``metrics.json`` go to
-    ``record_dir/<controller>_T<delay>_seed<seed>/``, written by the worker that ran it.
+    ``record_dir/<controller>_T<delay>[_J<jitter>][_L<loss>][_M<mass mismatch>]_seed<seed>/``
+    (``record_dir/<scenario>/...`` when several scenarios ran), written here from the bytes the
+    worker returned.
     """
-    rd = None if record_dir is None else str(record_dir)
-    refs = [Task(scenario, c, 0.0, s, duration, rd) for c in controllers for s in seeds]
-    delayed = [Task(scenario, c, float(d), s, duration, rd) for c in controllers for s in seeds for d in delays
-               if d > 0]
-    jobs = max(1, min(jobs or os.cpu_count() or 1, len(refs) + len(delayed)))
-    rows: list[dict[str, object]] = []
-    bar = tqdm(total=len(refs) + len(delayed), desc="sweep", unit="run", disable=not progress, file=sys.stderr)
-    ref_series: dict[tuple[str, int], dict[str, np.ndarray] | None] = {}
+    result = SweepResult([], dashboard=backend.dashboard)
+    bar = tqdm(total=grid.size, desc="sweep", unit="run", disable=not progress, file=sys.stderr)
+    want = record_dir is not None
 
-    def collect(results: Iterable) -> None:
-        for task, row, series in results:
-            rows.append(row)
-            if task.delay == 0.0:
-                ref_series[(task.controller, task.seed)] = series
-            bar.update()
+    def job(t: Task, ref: dict[str, np.ndarray] | None) -> tuple[Task, Job]:
+        return t, Job(t, _scenario_of(t), ref, want)
 
-    if jobs == 1:
-        collect(map(_work_reference, refs))
-        collect(map(_work_delayed, [(t, ref_series[(t.controller, t.seed)]) for t in delayed]))
-    else:
+    def done(out: dispatch.Outcome) -> list[tuple[Task, Job]]:
+        task: Task = out.key  # type: ignore[assignment]
+        if out.reasons:
+            result.retried[_where(grid, task)] = out.reasons
+        if out.error:
+            result.failed.append(_where(grid, task))
+            result.rows.append(_failed_row(task, out.attempts, out.error))
+            series = None
+        else:
+            v = out.value
+            result.rows.append(v["row"])
+            series = v["series"]
+            if record_dir is not None:
+                _save(record_dir / _where(grid, task), v["record"], v["metrics"])
+        bar.update()
+        bar.set_postfix(failed=len(result.failed), retried=len(result.retried), refresh=False)
+        # A reference that diverged or failed leaves its delayed cases without one (NaN ref_* metrics).
+        return [job(t, series) for t in grid.delayed.get(task, [])] if task.delay == 0.0 else []
+
+    dispatch.run_all(backend, work, [job(t, None) for t in grid.references], timeout, on_done=done)
+    bar.close()
+    result.rows.sort(key=lambda r: tuple(r[a] for a in AXES))  # type: ignore[arg-type]
+    return result
+
+
+def _save(folder: Path, record: bytes, metrics_json: str) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    # Under a temporary name and moved, as write_run does: a record.mcap that exists is complete.
+    tmp = folder / f".record.mcap.partial-{os.getpid()}"
+    tmp.write_bytes(record)
+    os.replace(tmp, folder / "record.mcap")
+    (folder / "metrics.json").write_text(metrics_json)
+
+
+def open_backend(jobs: int | None, scheduler: str | None, cases: int) -> dispatch.Backend:
+    """The backend of ``--jobs``/``--scheduler``, with the site steps compiled before any local worker starts.
+
+    Raises:
+        dispatch.SchedulerError: The scheduler did not answer (or dask is not installed).
+    """
+    jobs = max(1, min(jobs or os.cpu_count() or 1, cases))
+    if jobs > 1 or scheduler == "local":
         # Compiled (or loaded) here once, before the workers start: on a machine's first run each
         # spawned worker would otherwise compile the site steps on its own, about 90 s apiece.
         seconds, compiled = warm_up()
         if compiled:
             print(f"compiled the site steps in {seconds:.0f} s (cached for the next run)", file=sys.stderr)
-        # spawn: no fork of a process that has numba and pinocchio loaded; workers re-import.
-        with mp.get_context("spawn").Pool(jobs) as pool:
-            collect(pool.imap_unordered(_work_reference, refs))
-            collect(pool.imap_unordered(_work_delayed, [(t, ref_series[(t.controller, t.seed)]) for t in delayed]))
-    bar.close()
-    rows.sort(key=lambda r: (str(r["controller"]), float(r["delay_s"]), int(r["seed"])))  # type: ignore[arg-type]
-    return rows
+    return dispatch.make_backend(jobs, scheduler)
+
+
+def run_grid(scenario: str | Sequence[str], controllers: Sequence[str], delays: Sequence[float],
+             seeds: Sequence[int], duration: float | None = None, jobs: int | None = None, progress: bool = True,
+             record_dir: Path | None = None, *, scheduler: str | None = None,
+             jitters: Sequence[float] | None = None, losses: Sequence[float] | None = None,
+             mass_mismatches: Sequence[float] | None = None,
+             timeout: float = CASE_TIMEOUT_S) -> list[dict[str, object]]:
+    """All rows of the grid (the ``T = 0`` reference runs included), sorted by every axis.
+
+    ``jobs``: local worker processes (1: this process); ``scheduler``: a Dask scheduler's address,
+    or ``"local"`` for a ``LocalCluster`` of ``jobs`` processes. See :func:`run_sweep`.
+    """
+    grid = make_grid([scenario] if isinstance(scenario, str) else scenario, controllers, delays, seeds,
+                     duration, jitters, losses, mass_mismatches)
+    backend = open_backend(jobs, scheduler, grid.size)
+    try:
+        return run_sweep(grid, backend, progress, record_dir, timeout).rows
+    finally:
+        backend.close()
 
 
 def write_csv(rows: list[dict[str, object]], path: Path) -> None:
@@ -245,9 +384,11 @@ def limits(scenario: str) -> dict[str, float]:
 
 def plot(rows: list[dict[str, object]], out: Path, marks: dict[str, float], title: str,
          keep: dict[str, Figure] | None = None) -> dict[str, list[str]]:
-    """``tracking.png``, ``force.png``, ``energy.png``: mean over seeds per controller against delay
-    (bars: min to max); unstable runs are drawn as crosses at the top of the panel, a stable run
-    without the value (shorter than its settling time) draws nothing.
+    """``tracking.png``, ``force.png``, ``energy.png``: the mean over seeds of each controller
+    against delay, its 95 % interval (Student t, :mod:`shared.analysis.seedstats`) as a band (none
+    with one seed); one line per controller and per value of each other axis that varies (jitter,
+    loss, mass mismatch; its style tells them apart). Unstable runs are drawn as crosses at the top
+    of the panel, a stable run without the value (shorter than its settling time) draws nothing.
 
     Marks only what ran: Llewellyn's ``T_max`` (the ismc gains) when ismc or ismc-fd is in the
     rows, the P+d condition's ``T̄`` when pd is. ``keep``: the Figures, left open, by file name.
@@ -266,6 +407,7 @@ def plot(rows: list[dict[str, object]], out: Path, marks: dict[str, float], titl
               "energy.png": [("energy_min", "min channel energy (J)"), ("energy_final", "final channel energy (J)")]}
     drawn: dict[str, list[str]] = {}
     controllers = sorted({str(r["controller"]) for r in rows})
+    lines = _lines(rows)
     shown = [(marks["llewellyn_t_max_s"], "--", "Llewellyn $T_{max}$ (ismc, eq. 39)",
               bool({"ismc", "ismc-fd"} & set(controllers))),
              (marks["pd_t_max_s"], ":", "P+d condition $\\bar T$", "pd" in controllers)]
@@ -274,27 +416,21 @@ def plot(rows: list[dict[str, object]], out: Path, marks: dict[str, float], titl
                                  sharex=True)
         for ax, (key, label) in zip(axes[:, 0], metrics_, strict=True):
             finite = 0
-            for c in controllers:
-                pts: dict[float, list[float]] = {}
-                bad: set[float] = set()
-                for r in rows:
-                    if r["controller"] != c:
-                        continue
-                    d, v = float(r["delay_s"]), float(r[key])  # type: ignore[arg-type]
-                    if not r["stable"]:
-                        bad.add(d)
-                    elif math.isfinite(v):  # a stable run without the value (too short) draws nothing
-                        pts.setdefault(d, []).append(v)
+            for (line, c, style), members in lines.items():
+                # Unstable runs are crosses; a failed case (no run) is neither a value nor a cross.
+                bad = sorted({float(r["delay_s"]) for r in members  # type: ignore[arg-type]
+                              if not r["stable"] and r.get("status") != "failed"})
+                pts = sorted((float(cell["delay_s"]), seedstats.interval_of(cell, key))  # type: ignore[arg-type]
+                             for cell in seedstats.summarize(members, ["delay_s"], [key]) if cell[f"{key}_n"])
                 finite += len(pts)
-                ds = sorted(pts)
-                mean = [float(np.mean(pts[d])) for d in ds]
-                lo = [mean[i] - min(pts[d]) for i, d in enumerate(ds)]
-                hi = [max(pts[d]) - mean[i] for i, d in enumerate(ds)]
-                # The line carries the legend entry; its min-max bars beside it are unlabelled.
-                ax.plot(ds, mean, "-", marker="o", ms=3, lw=1.2, label=c, color=COLORS.get(c))
-                ax.errorbar(ds, mean, yerr=[lo, hi], fmt="none", capsize=2, lw=1.0, ecolor=COLORS.get(c))
+                ds = [d for d, _ in pts]
+                # The line carries the legend entry; its interval band beside it is unlabelled.
+                ax.plot(ds, [iv.mean for _, iv in pts], style, marker="o", ms=3, lw=1.2, label=line,
+                        color=COLORS.get(c))
+                ax.fill_between(ds, [iv.lo for _, iv in pts], [iv.hi for _, iv in pts], color=COLORS.get(c),
+                                alpha=0.2, lw=0)
                 if bad:
-                    ax.plot(sorted(bad), [1.0] * len(bad), "x", color=COLORS.get(c), label=f"{c}: unstable",
+                    ax.plot(bad, [1.0] * len(bad), "x", color=COLORS.get(c), label=f"{line}: unstable",
                             transform=ax.get_xaxis_transform())
             for mark, style, name, ran in shown:
                 if ran and math.isfinite(mark):
@@ -319,6 +455,21 @@ def plot(rows: list[dict[str, object]], out: Path, marks: dict[str, float], titl
     return drawn
 
 
+def _lines(rows: list[dict[str, object]]) -> dict[tuple[str, str, str], list[dict[str, object]]]:
+    """The rows of each line of a plot, by (legend label, controller, line style)."""
+    short = {"jitter_s": "jitter", "loss": "loss", "mass_mismatch": "mass mismatch"}
+    varying = [a for a in short if len({r.get(a, 0.0) for r in rows}) > 1]
+    combos = sorted({tuple(float(r[a]) for a in varying) for r in rows})  # type: ignore[arg-type]
+    styles = ["-", "--", "-.", ":"]
+    out: dict[tuple[str, str, str], list[dict[str, object]]] = {}
+    for r in sorted(rows, key=lambda r: str(r["controller"])):
+        combo = tuple(float(r[a]) for a in varying)  # type: ignore[arg-type]
+        c = str(r["controller"])
+        label = c + "".join(f", {short[a]} {v:g}" for a, v in zip(varying, combo, strict=True))
+        out.setdefault((label, c, styles[combos.index(combo) % len(styles)]), []).append(r)
+    return out
+
+
 def force_unit_of(rows: list[dict[str, object]]) -> str:
     """The unit of the force metrics of ``rows``: that of their scenario's slave task space."""
     # Here, not at the top: the grid's spawned workers import this module and never draw.
@@ -341,47 +492,187 @@ def ranking(rows: list[dict[str, object]], delay: float, key: str = "ref_nrmse")
     return sorted(((c, float(np.mean(v))) for c, v in by.items()), key=lambda cv: cv[1])
 
 
+# --- the command ---------------------------------------------------------------------------------
+
+REPORT_METRICS = ["ref_nrmse", "force_rmse", "energy_min"]  # what report.md compares between controllers
+
+
+def parse_seeds(tokens: Sequence[str]) -> list[int]:
+    """``--seeds``: integers and ranges ``A:B`` (``A`` to ``B - 1``, as Python's ``range``), sorted, once each.
+
+    Raises:
+        ValueError: A token that is neither, or an empty range (``5:2``).
+    """
+    seeds: set[int] = set()
+    for tok in tokens:
+        a, colon, b = tok.partition(":")
+        try:
+            lo, hi = (int(a), int(b)) if colon else (int(tok), int(tok) + 1)
+        except ValueError:
+            raise ValueError(f"--seeds {tok}: not a seed (an integer) nor a range A:B of them") from None
+        if lo < 0 or hi <= lo:
+            raise ValueError(f"--seeds {tok}: {'a seed is >= 0' if lo < 0 else 'an empty range'} "
+                             f"(A:B runs A to B - 1, so B must exceed A)")
+        seeds.update(range(lo, hi))
+    return sorted(seeds)
+
+
+def _floats(flag: str, tokens: Sequence[str] | None, lo: float, hi: float = math.inf) -> list[float] | None:
+    if tokens is None:
+        return None
+    out = []
+    for tok in tokens:
+        try:
+            v = float(tok)
+        except ValueError:
+            raise ValueError(f"{flag} {tok}: not a number") from None
+        if not (math.isfinite(v) and lo <= v <= hi):
+            raise ValueError(f"{flag} {tok}: must be between {lo:g} and {hi:g}")
+        out.append(v)
+    return out
+
+
+def write_report(cells: list[dict[str, object]], path: Path) -> tuple[int, int]:
+    """``report.md``: per cell but the controller (delays > 0), each pair of controllers on each of
+    :data:`REPORT_METRICS`, by :func:`shared.analysis.seedstats.compare_sentence`.
+
+    Returns:
+        How many comparisons it made, and how many of them the intervals resolved.
+    """
+    groups: dict[tuple, list[dict[str, object]]] = {}
+    for c in cells:
+        if float(c["delay_s"]) > 0:  # type: ignore[arg-type]
+            groups.setdefault(tuple(c[a] for a in CELL if a != "controller"), []).append(c)
+    lines = ["# Sweep report", "",
+             f"Each cell's {seedstats.LEVEL:.0%} interval is the Student-t confidence interval of its mean over "
+             "seeds (summary.csv; stable runs only). A difference between two controllers is said only "
+             "where their intervals separate (one's upper bound below the other's lower bound); where they "
+             "overlap, or a cell has fewer than 2 stable seeds, it says \"not resolved\". Lower is better for "
+             "every metric here but energy_min, whose negative values are energy the channel made.", ""]
+    made = resolved = 0
+    body: list[str] = []
+    for key, members in groups.items():
+        axes = dict(zip([a for a in CELL if a != "controller"], key, strict=True))
+        body += [f"## {axes['scenario']}: T = {axes['delay_s']:g} s, jitter {axes['jitter_s']:g} s, "
+                 f"loss {axes['loss']:g}, mass mismatch {axes['mass_mismatch']:g}", ""]
+        for c in members:
+            body.append(f"- {c['controller']}: {c['stable']} of {c['seeds']} seeds stable"
+                        + (f", {c['failed']} failed" if c["failed"] else ""))
+        body.append("")
+        for m in REPORT_METRICS:
+            for i, a in enumerate(members):
+                for b in members[i + 1:]:
+                    text, diff = seedstats.compare_sentence(m, str(a["controller"]), seedstats.interval_of(a, m),
+                                                            str(b["controller"]), seedstats.interval_of(b, m))
+                    body.append(f"- {text}")
+                    made += 1
+                    resolved += diff
+        body.append("")
+    lines += [f"{resolved} of {made} comparisons resolved by the intervals.", "", *body]
+    path.write_text("\n".join(lines).rstrip() + "\n")
+    return made, resolved
+
+
 def main(argv: list[str] | None = None) -> int:
-    from teleop_lab.shared.scenario_flags import parser  # plain-text help; only the command line needs it
+    from teleop_lab.shared.scenario_flags import out_dir_problem, parser  # plain-text help; the command line only
 
     ap = parser("teleop sweep", __doc__.splitlines()[0])
-    ap.add_argument("--scenario", default="paper-1dof", help="built-in name or TOML file (default: %(default)s)")
+    ap.add_argument("--scenarios", "--scenario", nargs="+", default=["paper-1dof"], metavar="NAME",
+                    help="built-in names or TOML files; each runs every case (default: %(default)s)")
     ap.add_argument("--delays", type=float, nargs="+", default=[0.05, 0.25, 0.5, 1.0, 2.0], metavar="T",
                     help="one-way delays T in s (T = 0 always runs, as the reference; default: %(default)s)")
     ap.add_argument("--controllers", nargs="+", default=list(CONTROLLERS), choices=CONTROLLERS, metavar="LAW",
                     help=f"control laws to compare: {', '.join(CONTROLLERS)} (default: all)")
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0], metavar="SEED",
-                    help="seeds of sensors, channel and random signals; each runs every case (default: %(default)s)")
+    ap.add_argument("--seeds", nargs="+", default=["0"], metavar="SEED",
+                    help="seeds of sensors, channel and random signals, each N or a range A:B (A to B - 1, "
+                         "e.g. 0:30); each runs every case (default: 0)")
+    ap.add_argument("--jitters", nargs="+", metavar="S",
+                    help="channel jitters in s, each with every delay > 0 (default: the scenario's)")
+    ap.add_argument("--losses", nargs="+", metavar="P",
+                    help="channel loss probabilities 0 to 1, each with every delay > 0 (default: the scenario's)")
+    ap.add_argument("--mass-mismatches", nargs="+", metavar="M",
+                    help="slave inertia mismatches (true = nominal x (1 + M), M > -1), each with every case "
+                         "(default: the scenario's)")
     ap.add_argument("--duration", type=float, help="simulated seconds per run (default: the scenario's)")
-    ap.add_argument("--jobs", type=int, help="worker processes (default: the machine's cores)")
-    ap.add_argument("--out", type=Path, required=True, help="folder for the CSV, the plots and the runs")
+    ap.add_argument("--jobs", type=int,
+                    help="local worker processes (default: the machine's cores; 1: this process, no deadline); "
+                         "with --scheduler local, the LocalCluster's")
+    ap.add_argument("--scheduler", metavar="ADDRESS",
+                    help="run the cases on the Dask cluster whose scheduler is at ADDRESS (tcp://HOST:8786), or "
+                         "on a new LocalCluster of --jobs processes with 'local'; its dashboard's address is "
+                         "printed (default: a local process pool)")
+    ap.add_argument("--case-timeout", type=float, default=CASE_TIMEOUT_S, metavar="S",
+                    help="a case not done S seconds after its submission fails (its worker lost, or stuck); "
+                         "a failed case is retried once, then written as a failed row (default: %(default)g)")
+    ap.add_argument("--out", type=Path, required=True,
+                    help="folder for sweep.csv, summary.csv, report.md, the plots and the runs")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--no-records", action="store_true",
                     help="skip each run's runs/<controller>_T<delay>_seed<seed>/record.mcap and metrics.json")
     args = ap.parse_args(argv)
-    if any(d < 0 or not math.isfinite(d) for d in args.delays):
-        print(f"error: --delays {args.delays}: must be finite and >= 0", file=sys.stderr)
-        return 2
     try:
-        load(args.scenario)
-        marks = limits(args.scenario)
-    except ScenarioError as exc:
+        seeds = parse_seeds(args.seeds)
+        jitters = _floats("--jitters", args.jitters, 0.0)
+        losses = _floats("--losses", args.losses, 0.0, 1.0)
+        masses = _floats("--mass-mismatches", args.mass_mismatches, -1.0)
+        if masses is not None and min(masses) <= -1.0:
+            raise ValueError(f"--mass-mismatches {min(masses):g}: must exceed -1 (the true inertia must be > 0)")
+        if any(d < 0 or not math.isfinite(d) for d in args.delays):
+            raise ValueError(f"--delays {' '.join(f'{d:g}' for d in args.delays)}: must be finite and >= 0")
+        if not (args.case_timeout > 0 and math.isfinite(args.case_timeout)):
+            raise ValueError(f"--case-timeout {args.case_timeout:g}: must be > 0 s")
+        if args.jobs is not None and args.jobs < 1:
+            raise ValueError(f"--jobs {args.jobs}: must be >= 1")
+        if why := out_dir_problem(args.out):
+            raise ValueError(f"--out {args.out}: {why}")
+        grid = make_grid(args.scenarios, args.controllers, args.delays, seeds, args.duration, jitters, losses, masses)
+        marks = {name: limits(name) for name in args.scenarios}
+    except (ValueError, ScenarioError) as exc:  # ScenarioError is a ValueError; named for the reader
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    args.out.mkdir(parents=True, exist_ok=True)
-    rows = run_grid(args.scenario, args.controllers, args.delays, args.seeds, args.duration, args.jobs,
-                    progress=not args.no_progress and sys.stderr.isatty(),
-                    record_dir=None if args.no_records else args.out / "runs")
+    try:
+        backend = open_backend(args.jobs, args.scheduler, grid.size)
+    except dispatch.SchedulerError as exc:
+        print(f"error: --scheduler {args.scheduler}: {exc}", file=sys.stderr)
+        return 2
+    try:
+        if backend.dashboard:
+            print(f"Dask dashboard: {backend.dashboard}", file=sys.stderr)
+        args.out.mkdir(parents=True, exist_ok=True)
+        res = run_sweep(grid, backend, progress=not args.no_progress and sys.stderr.isatty(),
+                        record_dir=None if args.no_records else args.out / "runs", timeout=args.case_timeout)
+    finally:
+        backend.close()
+    rows = res.rows
     write_csv(rows, args.out / "sweep.csv")
-    drawn = plot(rows, args.out, marks, Path(args.scenario).stem)
+    cells = seedstats.summarize(rows, CELL, METRICS)
+    seedstats.write_summary(cells, args.out / "summary.csv", CELL, METRICS)
+    made, resolved = write_report(cells, args.out / "report.md")
+    figures: dict[str, dict[str, list[str]]] = {}
+    for name in args.scenarios:
+        # One scenario: the plots in --out; several: in --out/<scenario>/ (a plot is of one).
+        where = args.out if len(args.scenarios) == 1 else args.out / Path(name).stem
+        where.mkdir(exist_ok=True)
+        figures[name] = plot([r for r in rows if r["scenario"] == name], where, marks[name], Path(name).stem)
     largest = max(args.delays)
-    summary = {"scenario": args.scenario, "marks": marks, "figures": drawn,
-               "records": None if args.no_records else "runs/<controller>_T<delay>_seed<seed>/record.mcap",
-               "ranking_at_largest_delay": {"delay_s": largest, "by": "ref_nrmse",
-                                            "order": ranking(rows, largest)}}
+    # The ranking of one cell per controller: the first scenario at the smallest jitter, loss and mismatch.
+    at = [r for r in rows if r["scenario"] == args.scenarios[0] and r["delay_s"] == largest]
+    if at:
+        low = {a: min(float(r[a]) for r in at) for a in ("jitter_s", "loss", "mass_mismatch")}  # type: ignore[arg-type]
+        at = [r for r in at if all(r[a] == v for a, v in low.items())]
+    order = ranking(at, largest)
+    one = len(args.scenarios) == 1
+    summary = {"scenarios": args.scenarios, "marks": marks[args.scenarios[0]] if one else marks,
+               "figures": figures[args.scenarios[0]] if one else figures,
+               "records": None if args.no_records else "runs/<controller>_T<delay>[_J..][_L..][_M..]_seed<seed>/"
+                                                       "record.mcap",
+               "cases": len(rows), "failed": res.failed, "retried": res.retried,
+               "report": {"comparisons": made, "resolved": resolved},
+               "ranking_at_largest_delay": {"delay_s": largest, "by": "ref_nrmse", "order": order}}
     (args.out / "sweep.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
-    print(f"wrote {args.out}/sweep.csv ({len(rows)} runs), tracking.png, force.png, energy.png"
+    print(f"wrote {args.out}/sweep.csv ({len(rows)} runs, {len(res.failed)} failed, {len(res.retried)} retried), "
+          f"summary.csv, report.md ({resolved} of {made} comparisons resolved), tracking.png, force.png, energy.png"
           + ("" if args.no_records else ", and runs/*/record.mcap + metrics.json per run"))
     print("at T = {:g} s, by position NRMSE vs the delay-free run: {}".format(
-        largest, ", ".join(f"{c} {v:.3f}" for c, v in ranking(rows, largest))))
+        largest, ", ".join(f"{c} {v:.3f}" for c, v in order)))
     return 0

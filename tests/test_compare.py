@@ -110,7 +110,7 @@ def test_sweep_cli_writes_csv_and_plots(tmp_path: Path) -> None:
     out = tmp_path / "sw"
     assert sweep.main(["--delays", "0.1", "--controllers", "tdpa", "--duration", "1.2", "--jobs", "1",
                        "--out", str(out), "--no-progress"]) == 0
-    for name in ("sweep.csv", "tracking.png", "force.png", "energy.png", "sweep.json"):
+    for name in ("sweep.csv", "summary.csv", "report.md", "tracking.png", "force.png", "energy.png", "sweep.json"):
         assert (out / name).stat().st_size > 100, name
     summary = json.loads((out / "sweep.json").read_text())
     assert math.isclose(summary["marks"]["llewellyn_t_max_s"], 0.365, abs_tol=0.01)

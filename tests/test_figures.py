@@ -194,10 +194,10 @@ def _rows(controllers: list[str], unstable: str | None = None) -> list[dict[str,
     for k, c in enumerate(controllers):
         for d in (0.0, 0.25, 1.0):
             bad = c == unstable and d == 1.0
-            row = {key: float("nan") for key in sweep.COLUMNS}
-            row |= {"scenario": "paper-1dof", "controller": c, "delay_s": d, "seed": 0, "stable": not bad,
-                    "error": ""}
-            row |= {key: 0.1 * (k + 1) + d for key in sweep.COLUMNS[5:-1]}
+            row: dict[str, object] = {"scenario": "paper-1dof", "controller": c, "delay_s": d, "jitter_s": 0.0,
+                                      "loss": 0.0, "mass_mismatch": 0.0, "seed": 0, "status": "ok",
+                                      "stable": not bad, "error": ""}
+            row |= {key: 0.1 * (k + 1) + d for key in sweep.METRICS}
             rows.append(row)
     return rows
 

@@ -1,0 +1,134 @@
+"""Statistics of a sweep over seeds: per cell the mean, standard deviation and 95 % interval.
+
+A *cell* is one combination of every axis of a sweep but the seed (scenario, controller, delay,
+jitter, loss, mass mismatch); its seeds are independent draws of the sensors, the channel and the
+random signals, so the spread over them is what one more seed would vary by. Per cell and metric
+(:func:`summarize`): ``n`` (the stable runs of the cell whose value is finite; an unstable or
+failed run has no value that a mean could use), the mean, the sample standard deviation
+(``ddof = 1``) and the 95 % confidence interval of the mean by Student's t,
+``mean ± t(0.975, n - 1) · std / √n``. With ``n < 2`` there is no interval (its bounds are NaN).
+
+:func:`compare_sentences` says a difference between two cells only where their intervals
+separate (one's upper bound below the other's lower bound); where they overlap it says
+"not resolved". Non-overlap of two 95 % intervals is a conservative test of a difference of
+means (it implies a two-sample test at a level well below 5 %): a difference it reports is one
+the seeds resolve, and some real differences stay "not resolved" until more seeds run.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+LEVEL = 0.95  # the confidence level of every interval here
+
+
+@dataclass(frozen=True)
+class Interval:
+    """The seed statistics of one metric in one cell."""
+
+    n: int
+    mean: float
+    std: float
+    lo: float
+    hi: float
+
+    @property
+    def resolved(self) -> bool:
+        """Whether there is an interval at all (two values or more)."""
+        return self.n >= 2 and math.isfinite(self.lo) and math.isfinite(self.hi)
+
+
+def interval(values: Sequence[float]) -> Interval:
+    """Mean, sample std and the 95 % Student-t interval of the mean of ``values`` (finite ones only)."""
+    from scipy.stats import t as student_t  # the analysis extra; only the statistics need it
+
+    v = np.array([x for x in values if math.isfinite(x)], dtype=float)
+    n = len(v)
+    if n == 0:
+        return Interval(0, math.nan, math.nan, math.nan, math.nan)
+    mean = float(np.mean(v))
+    if n == 1:
+        return Interval(1, mean, math.nan, math.nan, math.nan)
+    std = float(np.std(v, ddof=1))
+    half = float(student_t.ppf(0.5 + LEVEL / 2, n - 1)) * std / math.sqrt(n)
+    return Interval(n, mean, std, mean - half, mean + half)
+
+
+def summarize(rows: Sequence[dict[str, object]], cell_axes: Sequence[str],
+              metrics: Sequence[str]) -> list[dict[str, object]]:
+    """One summary row per cell (the distinct values of ``cell_axes``), in the rows' order.
+
+    Each summary row holds the cell's axes, ``seeds`` (its rows), ``stable`` and ``failed`` (how
+    many of them), and per metric ``<m>_n``, ``<m>_mean``, ``<m>_std``, ``<m>_ci95_lo``,
+    ``<m>_ci95_hi`` over the cell's stable runs.
+    """
+    cells: dict[tuple, list[dict[str, object]]] = {}
+    for r in rows:
+        cells.setdefault(tuple(r[a] for a in cell_axes), []).append(r)
+    out = []
+    for key, members in cells.items():
+        stable = [r for r in members if r["stable"]]
+        row: dict[str, object] = dict(zip(cell_axes, key, strict=True))
+        row |= {"seeds": len(members), "stable": len(stable),
+                "failed": sum(1 for r in members if r.get("status") == "failed")}
+        for m in metrics:
+            iv = interval([float(r[m]) for r in stable])  # type: ignore[arg-type]
+            row |= {f"{m}_n": iv.n, f"{m}_mean": iv.mean, f"{m}_std": iv.std, f"{m}_ci95_lo": iv.lo,
+                    f"{m}_ci95_hi": iv.hi}
+        out.append(row)
+    return out
+
+
+def columns(cell_axes: Sequence[str], metrics: Sequence[str]) -> list[str]:
+    """The header of ``summary.csv``."""
+    return [*cell_axes, "seeds", "stable", "failed",
+            *(f"{m}_{s}" for m in metrics for s in ("n", "mean", "std", "ci95_lo", "ci95_hi"))]
+
+
+def interval_of(cell: dict[str, object], metric: str) -> Interval:
+    """The :class:`Interval` of ``metric`` that :func:`summarize` put in ``cell``."""
+    return Interval(int(cell[f"{metric}_n"]), *(float(cell[f"{metric}_{s}"])  # type: ignore[arg-type]
+                                                for s in ("mean", "std", "ci95_lo", "ci95_hi")))
+
+
+def write_summary(cells: Sequence[dict[str, object]], path: Path, cell_axes: Sequence[str],
+                  metrics: Sequence[str]) -> None:
+    """``summary.csv``: floats to 9 significant digits, like ``sweep.csv``, so reruns compare byte for byte."""
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=columns(cell_axes, metrics))
+        w.writeheader()
+        for c in cells:
+            w.writerow({k: (f"{v:.9g}" if isinstance(v, float) else v) for k, v in c.items()})
+
+
+def _fmt(iv: Interval) -> str:
+    if iv.n == 0:
+        return "no value (n = 0)"
+    if not iv.resolved:
+        return f"{iv.mean:.4g} (n = {iv.n}, no interval)"
+    return f"{iv.mean:.4g} [{iv.lo:.4g}, {iv.hi:.4g}] (n = {iv.n})"
+
+
+def compare_sentence(metric: str, a: str, ia: Interval, b: str, ib: Interval) -> tuple[str, bool]:
+    """One sentence on ``metric`` of cells ``a`` and ``b``, and whether it claims a difference.
+
+    A difference is said only where both intervals exist and separate; the numbers it follows
+    from are in the sentence.
+    """
+    nums = f"{a} {_fmt(ia)}, {b} {_fmt(ib)}"
+    if not (ia.resolved and ib.resolved):
+        return f"{metric}: {nums}: not resolved (an interval needs 2 stable seeds or more).", False
+    lo, hi = (a, ia), (b, ib)
+    if ib.mean < ia.mean:
+        lo, hi = hi, lo
+    if lo[1].hi < hi[1].lo:
+        return (f"{metric}: {lo[0]} is lower than {hi[0]}: {nums}; the intervals separate "
+                f"({lo[1].hi:.4g} < {hi[1].lo:.4g})."), True
+    return (f"{metric}: {nums}: not resolved, the intervals overlap "
+            f"({max(ia.lo, ib.lo):.4g} to {min(ia.hi, ib.hi):.4g} is in both)."), False
