@@ -33,7 +33,8 @@ COPY . /src/
 # missing from the folder fails here, by name). Then, as the user that runs them: fail the build,
 # not the first start, if a service cannot even be imported (a missing library), and compile the
 # JIT kernels once (a site's step), so that no container start pays for it; a failed warm-up only
-# costs that time later.
+# costs that time later. The cluster extra (dask.distributed): the same image is the scheduler and
+# the workers of docker-compose.sweep.yml.
 RUN set -eu; \
     if ! ldconfig -p | grep -q libgomp.so.1 || ! ldconfig -p | grep -q libquadmath.so.0; then \
         apt-get update; apt-get install -y --no-install-recommends libgomp1 libquadmath0; \
@@ -44,15 +45,16 @@ RUN set -eu; \
     wheels=/src/docker/wheels; \
     if ls "$wheels"/*.whl >/dev/null 2>&1; then \
         /opt/venv/bin/pip install --no-index --find-links "$wheels" -r "$wheels/.requirements.txt"; \
-        /opt/venv/bin/pip install --no-index --find-links "$wheels" --no-build-isolation /src; \
+        /opt/venv/bin/pip install --no-index --find-links "$wheels" --no-build-isolation "/src[cluster]"; \
     else \
-        /opt/venv/bin/pip install /src; \
+        /opt/venv/bin/pip install "/src[cluster]"; \
     fi; \
     rm -rf /src; \
     cd /home/teleop; \
     as_teleop() { setpriv --reuid=teleop --regid=teleop --init-groups env HOME=/home/teleop "$@"; }; \
     as_teleop python3 -c "import pinocchio, zenoh, teleop_lab.shared.loop, teleop_lab.shared.transport.router, \
-teleop_lab.master_app.service, teleop_lab.slave_app.service, teleop_lab.netem.service, teleop_lab.web.app"; \
+teleop_lab.master_app.service, teleop_lab.slave_app.service, teleop_lab.netem.service, teleop_lab.web.app, \
+teleop_lab.shared.sweep, distributed, bokeh"; \
     as_teleop python3 -c "from teleop_lab.shared.loop import warm_up; print('site steps compiled in %.0f s' % warm_up()[0])" \
     || echo "warm-up run failed: kernels will be compiled at first start"
 USER teleop

@@ -93,12 +93,14 @@ if [ "$DO_IMAGE" -eq 1 ]; then
 fi
 
 if [ "$DO_WHEELS" -eq 1 ]; then
-    # Every runtime dependency of pyproject.toml, plus the build backend the image needs to
+    # Every runtime dependency of pyproject.toml and of the cluster extra the image installs
+    # (dask.distributed, for docker-compose.sweep.yml), plus the build backend the image needs to
     # install the project itself without an index.
     reqs="$(python3 -c '
 import tomllib
 p = tomllib.load(open("pyproject.toml", "rb"))
-print("\n".join(p["project"]["dependencies"] + p["build-system"]["requires"]))')"
+print("\n".join(p["project"]["dependencies"] + p["project"]["optional-dependencies"]["cluster"]
+                + p["build-system"]["requires"]))')"
     # The image's Python: CPython 3.11 on glibc 2.36 (bookworm), x86_64. pip does not infer older
     # manylinux tags from a newer one, so every tag glibc 2.36 runs is listed; abi3 wheels (zenoh)
     # and pure-Python ones (none) match too.

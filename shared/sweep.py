@@ -1,23 +1,37 @@
-"""``teleop sweep``: controllers × delays × seeds, in parallel, into a CSV and plots against delay.
+"""``teleop sweep``: a grid of runs over controllers, delays and seeds, locally or on a Dask cluster.
 
-    teleop sweep --delays 0 0.1 0.5 2 --controllers ismc pd wave tdpa --seeds 0 1 --out runs/sweep
+Controllers × delays × seeds (× jitters, losses, mass mismatches, scenarios) into ``sweep.csv``,
+``summary.csv`` (95 % intervals over seeds), ``report.md`` and plots against delay.
 
-Every run is the in-process loop of :func:`shared.loop.build` on the same scenario with only
-``controller``, ``channel.delay`` and ``seed`` changed; each ``(controller, seed)`` also runs at
-``T = 0``, the delay-free reference its delayed runs are judged against
-(:func:`shared.analysis.metrics.reference_error`). Metrics per run (``sweep.csv``, one row each):
-position RMSE/NRMSE against the reference, the tracking error against the delayed master, maximum
-error, force tracking error, position drift, and the channel energy a passivity observer measures
-(:func:`shared.analysis.metrics.channel_energy`). Each run also leaves
-``runs/<controller>_T<delay>_seed<seed>/record.mcap`` (the same record ``teleop experiment``
-writes, :mod:`shared.record.experiment_record`, so ``teleop report`` judges it by the same code)
-and that run's ``metrics.json``. Plots (``tracking.png``, ``force.png``,
-``energy.png``): one line per controller against delay, the Llewellyn ``T_max`` of the ismc gains
-(eq. 39) marked when an ismc law ran and the P+d condition's ``T̄`` when pd did.
+    teleop sweep --delays 0.1 0.5 2 --controllers ismc pd wave tdpa --seeds 0:30 --out runs/sweep
+    teleop sweep --scheduler tcp://HOST:8786 --seeds 0:30 --jitters 0 0.01 --out runs/study
 
-The grid runs on a spawn-safe :mod:`multiprocessing` pool (``--jobs``, default: the machine's
-cores); rows are sorted, and no wall-clock figure enters the CSV, so a seeded grid gives the same
-file every time.
+Every run is the in-process loop of :func:`shared.loop.build` on a scenario with only
+``controller``, ``channel.delay``, ``channel.jitter``, ``channel.loss``, ``slave.mass_mismatch``
+and ``seed`` changed (an axis not given stays at the scenario's value). Each ``(scenario,
+controller, mass mismatch, seed)`` also runs at ``T = 0`` without jitter or loss, the delay-free
+reference its delayed runs are judged against (:func:`shared.analysis.metrics.reference_error`);
+every delay ``> 0`` runs with every jitter and loss. Metrics per run (``sweep.csv``, one row each,
+naming all its axes, with its ``status``: ``ok``, ``diverged`` or ``failed``): position RMSE/NRMSE
+against the reference, the tracking error against the delayed master, maximum error, force tracking
+error, position drift, and the channel energy a passivity observer measures
+(:func:`shared.analysis.metrics.channel_energy`). ``summary.csv``: per cell (every axis but the
+seed) the mean, standard deviation and 95 % Student-t interval of each metric over the stable
+seeds (:mod:`shared.analysis.seedstats`); ``report.md`` compares the controllers of each cell and
+says a difference only where their intervals separate. Each run also leaves
+``runs/<controller>_T<delay>[_J<jitter>][_L<loss>][_M<mismatch>]_seed<seed>/record.mcap`` (the
+same record ``teleop experiment`` writes, :mod:`shared.record.experiment_record`, so ``teleop
+report`` judges it by the same code) and that run's ``metrics.json``: the worker returns their
+bytes and this process writes them, so workers need no shared filesystem. Plots
+(``tracking.png``, ``force.png``, ``energy.png``): the seed mean per controller against delay with
+its interval as a band, the Llewellyn ``T_max`` of the ismc gains (eq. 39) marked when an ismc law
+ran and the P+d condition's ``T̄`` when pd did.
+
+Where the cases run (:mod:`shared.dispatch`): a spawn-safe :mod:`multiprocessing` pool (``--jobs``,
+default: the machine's cores; 1: this process), or a Dask cluster (``--scheduler``). A case that
+raises, loses its worker or passes its deadline (``--case-timeout``) is retried once, then written
+as a failed row with the reason. Rows are sorted by every axis, and no wall-clock figure enters the
+CSVs, so a seeded grid gives the same files every time, wherever it ran.
 """
 
 from __future__ import annotations

@@ -216,11 +216,19 @@ def compose_up(files: list[str], extra_env: dict[str, str] | None = None) -> Ite
         env.pop(var, None)
     services = ["router_m", "router_s", "master", "slave", "netem", "web"]
     st = Stack([*cmd, *(a for f in files for a in ("-f", str(ROOT / f)))], env, services)
-    try:
+    with torn_down(st):
         st("up", "-d", "--no-build", *services, timeout=900)
         t_up = st.wait_healthy()
         print(f"image ready in {t_build:.0f} s; stack {project} healthy {t_up:.0f} s after up")
         yield st
+
+
+@contextlib.contextmanager
+def torn_down(st: Stack) -> Iterator[None]:
+    """Run the block; on a failure print the stack's last logs; then bring it down, whatever happened."""
+    project = st.env["COMPOSE_PROJECT_NAME"]
+    try:
+        yield
     except BaseException:
         print(st("logs", "--no-color", "--tail", "40", check=False).stdout[-8000:], file=sys.stderr)
         raise
@@ -338,3 +346,47 @@ def test_secure_compose_tracks_over_mtls_and_strangers_cannot_publish_to_the_sla
           f"link/master/state {links} of 200 (the proxy's own {real} meanwhile)")
     assert commands > 0, "the control failed: the web's certificate did not connect, so nothing was tested"
     assert links == 0 and real > 0, "a stranger's link/master/state reached the slave's site"
+
+
+# ---------------------------------------------------------------------------------------------
+# docker-compose.sweep.yml: a Dask scheduler and 2 workers from the same image.
+
+
+@pytest.mark.timeout(1800)
+def test_compose_sweep_cluster_gives_the_csvs_of_this_process(tmp_path: Path) -> None:
+    """The same seeded grid on the compose cluster and in this process: byte-identical sweep.csv and
+    summary.csv, the workers reached only through the scheduler's port on 127.0.0.1."""
+    from distributed import Client
+
+    from teleop_lab.shared import sweep
+    from teleop_lab.shared.analysis import seedstats
+
+    reason = docker_engine() or (None if compose_command() else "no docker compose nor docker-compose")
+    if reason:
+        pytest.skip(reason)
+    image = build_image()
+    project = f"teleop-sweep-test-{os.getpid()}-{int(time.time()) % 100000}"
+    port = free_port()
+    env = {**os.environ, "COMPOSE_PROJECT_NAME": project, "TELEOP_IMAGE": image,
+           "TELEOP_SCHEDULER_PORT": str(port), "TELEOP_DASHBOARD_PORT": str(free_port())}
+    st = Stack([*compose_command(), "-f", str(ROOT / "docker-compose.sweep.yml")], env, ["scheduler", "worker"])
+    axes = dict(scenario="paper-1dof", controllers=["ismc", "wave"], delays=[0.2], seeds=[0, 1], duration=1.0,
+                jitters=[0.0, 0.02])
+    with torn_down(st):
+        st("up", "-d", "--no-build", "--scale", "worker=2", timeout=300)
+        published = st("port", "scheduler", "8786").stdout.strip()
+        assert published == f"127.0.0.1:{port}", published  # loopback only
+        with Client(f"tcp://127.0.0.1:{port}", timeout=60) as client:
+            client.wait_for_workers(2, timeout=300)
+            assert sorted(client.nthreads().values()) == [1, 1]
+        there = sweep.run_grid(**axes, scheduler=f"tcp://127.0.0.1:{port}", progress=False)  # type: ignore[arg-type]
+    here = sweep.run_grid(**axes, jobs=1, progress=False)  # type: ignore[arg-type]
+    files = {}
+    for name, rows in (("here", here), ("compose", there)):
+        (tmp_path / name).mkdir()
+        sweep.write_csv(rows, tmp_path / name / "sweep.csv")
+        seedstats.write_summary(seedstats.summarize(rows, sweep.CELL, sweep.METRICS), tmp_path / name / "summary.csv",
+                                sweep.CELL, sweep.METRICS)
+        files[name] = [(tmp_path / name / f).read_bytes() for f in ("sweep.csv", "summary.csv")]
+    assert len(there) == 12 and all(r["status"] == "ok" for r in there)
+    assert files["compose"] == files["here"]

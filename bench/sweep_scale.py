@@ -1,0 +1,118 @@
+"""``teleop sweep``'s throughput: runs/s on 1 and 2 workers, local process pool against Dask.
+
+    .venv/bin/python bench/sweep_scale.py [--seeds 2] [--out docs/benchmarks.md]
+
+One grid of 5 s cases (``paper-1dof``; ismc, pd and wave at T = 0.5 s; its references at T = 0
+included) runs on: this process (the case's own time, no dispatch), a spawn pool of 1 and 2
+processes, and a Dask ``LocalCluster`` of 1 and 2 single-threaded worker processes. Each backend
+first runs one case per worker, untimed (the workers' imports and compiled-code loads), then the
+grid, timed from its first submission to its last row. Per backend:
+
+- runs/s: cases / wall time;
+- time per case per worker: workers × wall time / cases, what one case costs a worker there;
+- overhead per case: that minus the case's own time in this process, and as a ratio of it.
+
+The rows must be the same on every backend (``sweep.csv`` byte for byte); the run says whether
+they were. The table goes into ``docs/benchmarks.md`` as its section ``Sweep scaling``, with the
+machine (:func:`bench.machine.describe`) and the load average at the start and the end: the
+machine's other work shares its 2 cores with the workers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bench.machine import describe  # noqa: E402
+from teleop_lab.shared import dispatch, sweep  # noqa: E402
+from teleop_lab.shared.loop import warm_up  # noqa: E402
+
+SECTION = "## Sweep scaling (`bench/sweep_scale.py`)"
+CONTROLLERS = ["ismc", "pd", "wave"]
+DELAY = 0.5
+DURATION = 5.0  # simulated seconds per case
+
+
+def _csv(rows: list[dict[str, object]]) -> bytes:
+    with tempfile.TemporaryDirectory() as tmp:
+        sweep.write_csv(rows, Path(tmp) / "sweep.csv")
+        return (Path(tmp) / "sweep.csv").read_bytes()
+
+
+def timed(backend: dispatch.Backend, grid: sweep.Grid, workers: int) -> tuple[float, bytes]:
+    """Wall time of ``grid`` on ``backend`` after an untimed case per worker, and its sweep.csv."""
+    warm = sweep.make_grid(["paper-1dof"], ["wave"], [], list(range(100, 100 + workers)), DURATION)
+    sweep.run_sweep(warm, backend, progress=False)
+    t0 = time.perf_counter()
+    res = sweep.run_sweep(grid, backend, progress=False)
+    wall = time.perf_counter() - t0
+    if res.failed:
+        raise SystemExit(f"bench: {len(res.failed)} cases failed: {res.retried}")
+    return wall, _csv(res.rows)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=2, help="seeds per controller (default: %(default)s)")
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "benchmarks.md",
+                    help="markdown file whose section 'Sweep scaling' is (re)written (default: %(default)s)")
+    args = ap.parse_args()
+    warm_up()
+    load0 = os.getloadavg()[0]
+    start = time.perf_counter()
+    grid = sweep.make_grid(["paper-1dof"], CONTROLLERS, [DELAY], list(range(args.seeds)), DURATION)
+    n = grid.size
+    print(f"{n} cases of {DURATION:g} s", file=sys.stderr)
+    inline_wall, reference = timed(dispatch.InlineBackend(), grid, 1)
+    case_s = inline_wall / n
+    results = [("this process", 1, inline_wall, True)]
+    for label, make in (("process pool", dispatch.PoolBackend), ("Dask LocalCluster", None)):
+        for workers in (1, 2):
+            backend = make(workers) if make else dispatch.DaskBackend("local", workers)
+            try:
+                wall, csv = timed(backend, grid, workers)
+            finally:
+                backend.close()
+            results.append((label, workers, wall, csv == reference))
+            print(f"{label} x{workers}: {wall:.1f} s", file=sys.stderr)
+    load1 = os.getloadavg()[0]
+    lines = [SECTION, "",
+             f"Machine: `{describe()}`. Load average (1 min) {load0:.1f} at the start, {load1:.1f} at the end; the "
+             f"run took {time.perf_counter() - start:.0f} s. Grid: `paper-1dof`, {', '.join(CONTROLLERS)} at "
+             f"T = {DELAY:g} s and their T = 0 references, {args.seeds} seeds: {n} cases of {DURATION:g} s "
+             "simulated each. Wall time from the first submission to the last row, after one untimed case per "
+             "worker (imports, compiled-code loads). A case's own time: this process's wall time / cases. "
+             "Overhead per case: workers × wall time / cases − the case's own time.", "",
+             "| backend | workers | wall (s) | runs/s | time per case per worker (s) | overhead per case (s) "
+             "| overhead / case's time | sweep.csv as this process's |",
+             "|---|---|---|---|---|---|---|---|"]
+    for label, workers, wall, same in results:
+        per = workers * wall / n
+        over = per - case_s
+        lines.append(f"| {label} | {workers} | {wall:.1f} | {n / wall:.3f} | {per:.3f} | "
+                     f"{over:+.3f} | {over / case_s:+.1%} | {'identical' if same else '**differs**'} |")
+    dask2 = next(r for r in results if r[0] == "Dask LocalCluster" and r[1] == 2)
+    pool2 = next(r for r in results if r[0] == "process pool" and r[1] == 2)
+    lines += ["", f"Dask against the pool on 2 workers: {dask2[2] / pool2[2]:.3f}× the pool's wall time. "
+              "With 2 workers on 2 cores the machine's other processes (the client, the scheduler, anything "
+              "else running) take from the workers' share, so the 2-worker rows measure the machine as much as "
+              "the dispatch; the 1-worker rows are the cleaner figure of a case's overhead.", ""]
+    section = "\n".join(lines)
+    text = args.out.read_text() if args.out.exists() else ""
+    pattern = re.compile(re.escape(SECTION) + r".*?(?=^## |\Z)", re.S | re.M)
+    text = pattern.sub(lambda _: section + "\n", text) if pattern.search(text) else text.rstrip() + "\n\n" + section
+    args.out.write_text(text.rstrip() + "\n")
+    print(section)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
