@@ -6,7 +6,8 @@ One grid of 5 s cases (``paper-1dof``; ismc, pd and wave at T = 0.5 s; its refer
 included) runs on: this process (the case's own time, no dispatch), a spawn pool of 1 and 2
 processes, and a Dask ``LocalCluster`` of 1 and 2 single-threaded worker processes. Each backend
 first runs one case per worker, untimed (the workers' imports and compiled-code loads), then the
-grid, timed from its first submission to its last row. Per backend:
+grid ``--repeats`` times, each timed from its first submission to its last row; the shortest is
+kept (other load on the machine only ever adds time). Per backend:
 
 - runs/s: cases / wall time;
 - time per case per worker: workers × wall time / cases, what one case costs a worker there;
@@ -47,21 +48,28 @@ def _csv(rows: list[dict[str, object]]) -> bytes:
         return (Path(tmp) / "sweep.csv").read_bytes()
 
 
-def timed(backend: dispatch.Backend, grid: sweep.Grid, workers: int) -> tuple[float, bytes]:
-    """Wall time of ``grid`` on ``backend`` after an untimed case per worker, and its sweep.csv."""
+def timed(backend: dispatch.Backend, grid: sweep.Grid, workers: int, repeats: int) -> tuple[float, bool, bytes]:
+    """The shortest of ``repeats`` wall times of ``grid`` on ``backend`` (after an untimed case per
+    worker), whether every repeat gave the same sweep.csv, and that file."""
     warm = sweep.make_grid(["paper-1dof"], ["wave"], [], list(range(100, 100 + workers)), DURATION)
     sweep.run_sweep(warm, backend, progress=False)
-    t0 = time.perf_counter()
-    res = sweep.run_sweep(grid, backend, progress=False)
-    wall = time.perf_counter() - t0
-    if res.failed:
-        raise SystemExit(f"bench: {len(res.failed)} cases failed: {res.retried}")
-    return wall, _csv(res.rows)
+    walls, csvs = [], set()
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        res = sweep.run_sweep(grid, backend, progress=False)
+        walls.append(time.perf_counter() - t0)
+        if res.failed:
+            raise SystemExit(f"bench: {len(res.failed)} cases failed: {res.retried}")
+        csvs.add(_csv(res.rows))
+    return min(walls), len(csvs) == 1, csvs.pop()
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=2, help="seeds per controller (default: %(default)s)")
+    ap.add_argument("--repeats", type=int, default=2,
+                    help="timed runs per backend, the shortest kept: the machine's other load only adds time "
+                         "(default: %(default)s)")
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "benchmarks.md",
                     help="markdown file whose section 'Sweep scaling' is (re)written (default: %(default)s)")
     args = ap.parse_args()
@@ -71,28 +79,29 @@ def main() -> int:
     grid = sweep.make_grid(["paper-1dof"], CONTROLLERS, [DELAY], list(range(args.seeds)), DURATION)
     n = grid.size
     print(f"{n} cases of {DURATION:g} s", file=sys.stderr)
-    inline_wall, reference = timed(dispatch.InlineBackend(), grid, 1)
+    inline_wall, stable, reference = timed(dispatch.InlineBackend(), grid, 1, args.repeats)
     case_s = inline_wall / n
-    results = [("this process", 1, inline_wall, True)]
+    results = [("this process", 1, inline_wall, stable)]
     for label, make in (("process pool", dispatch.PoolBackend), ("Dask LocalCluster", None)):
         for workers in (1, 2):
             backend = make(workers) if make else dispatch.DaskBackend("local", workers)
             try:
-                wall, csv = timed(backend, grid, workers)
+                wall, stable, csv = timed(backend, grid, workers, args.repeats)
             finally:
                 backend.close()
-            results.append((label, workers, wall, csv == reference))
+            results.append((label, workers, wall, stable and csv == reference))
             print(f"{label} x{workers}: {wall:.1f} s", file=sys.stderr)
     load1 = os.getloadavg()[0]
     lines = [SECTION, "",
              f"Machine: `{describe()}`. Load average (1 min) {load0:.1f} at the start, {load1:.1f} at the end; the "
              f"run took {time.perf_counter() - start:.0f} s. Grid: `paper-1dof`, {', '.join(CONTROLLERS)} at "
              f"T = {DELAY:g} s and their T = 0 references, {args.seeds} seeds: {n} cases of {DURATION:g} s "
-             "simulated each. Wall time from the first submission to the last row, after one untimed case per "
-             "worker (imports, compiled-code loads). A case's own time: this process's wall time / cases. "
+             f"simulated each. Wall time from the first submission to the last row, the shortest of {args.repeats} "
+             "runs, after one untimed case per worker (imports, compiled-code loads). A case's own time: this "
+             "process's wall time / cases. "
              "Overhead per case: workers × wall time / cases − the case's own time.", "",
              "| backend | workers | wall (s) | runs/s | time per case per worker (s) | overhead per case (s) "
-             "| overhead / case's time | sweep.csv as this process's |",
+             "| overhead / case's time | sweep.csv as this process's, every repeat |",
              "|---|---|---|---|---|---|---|---|"]
     for label, workers, wall, same in results:
         per = workers * wall / n

@@ -42,7 +42,7 @@ import math
 import os
 import sys
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -155,11 +155,6 @@ class Task:
                                                        ("M", self.mass_mismatch)) if v)
         return f"{self.controller}_T{self.delay:g}{extra}_seed{self.seed}"
 
-    @property
-    def reference(self) -> Task:
-        """The delay-free run this case is judged against: no delay, no jitter, no loss."""
-        return replace(self, delay=0.0, jitter=0.0, loss=0.0)
-
 
 def _scenario_of(task: Task) -> Scenario:
     over: dict[str, object] = {"controller": task.controller, "channel.delay": task.delay, "seed": task.seed,
@@ -258,11 +253,16 @@ def make_grid(scenarios: Sequence[str], controllers: Sequence[str], delays: Sequ
     """
     refs: list[Task] = []
     delayed: dict[Task, list[Task]] = {}
+
+    def once(values: Iterable) -> list:  # a value given twice runs once (its rows would repeat)
+        return list(dict.fromkeys(values))
+
+    scenarios, controllers, delays, seeds = once(scenarios), once(controllers), once(delays), once(seeds)
     for name in scenarios:
         sc = load(name)
-        js = [float(v) for v in (jitters if jitters is not None else [sc.channel.jitter])]
-        ls = [float(v) for v in (losses if losses is not None else [sc.channel.loss])]
-        ms = [float(v) for v in (mass_mismatches if mass_mismatches is not None else [sc.slave.mass_mismatch])]
+        js = once(float(v) for v in (jitters if jitters is not None else [sc.channel.jitter]))
+        ls = once(float(v) for v in (losses if losses is not None else [sc.channel.loss]))
+        ms = once(float(v) for v in (mass_mismatches if mass_mismatches is not None else [sc.slave.mass_mismatch]))
         for c in controllers:
             for mm in ms:
                 for s in seeds:
@@ -422,6 +422,8 @@ def plot(rows: list[dict[str, object]], out: Path, marks: dict[str, float], titl
     drawn: dict[str, list[str]] = {}
     controllers = sorted({str(r["controller"]) for r in rows})
     lines = _lines(rows)
+    k = len({r["seed"] for r in rows})
+    seeds = "one seed" if k == 1 else f"mean of {k} seeds, band: its 95 % interval"
     shown = [(marks["llewellyn_t_max_s"], "--", "Llewellyn $T_{max}$ (ismc, eq. 39)",
               bool({"ismc", "ismc-fd"} & set(controllers))),
              (marks["pd_t_max_s"], ":", "P+d condition $\\bar T$", "pd" in controllers)]
@@ -463,7 +465,7 @@ def plot(rows: list[dict[str, object]], out: Path, marks: dict[str, float], titl
                 entries.setdefault(text, handle)
         legend_outside(axes[0, 0], handles=list(entries.values()), labels=list(entries))
         axes[-1, 0].set_xlabel("one-way delay T (s)")
-        fig.suptitle(f"{title}: {png.removesuffix('.png')} against delay", fontsize=10)
+        fig.suptitle(f"{title}: {png.removesuffix('.png')} against delay, {seeds}", fontsize=10)
         save(fig, out / png, keep=keep)
         drawn[png] = [key for key, _ in metrics_]
     return drawn
@@ -652,6 +654,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if backend.dashboard:
             print(f"Dask dashboard: {backend.dashboard}", file=sys.stderr)
+        if isinstance(backend, dispatch.DaskBackend) and not backend.client.nthreads():
+            print(f"note: the cluster has no worker yet; each case waits for one at most --case-timeout "
+                  f"({args.case_timeout:g} s), twice", file=sys.stderr)
         args.out.mkdir(parents=True, exist_ok=True)
         res = run_sweep(grid, backend, progress=not args.no_progress and sys.stderr.isatty(),
                         record_dir=None if args.no_records else args.out / "runs", timeout=args.case_timeout)
