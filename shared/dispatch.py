@@ -35,7 +35,7 @@ from typing import Any
 # deaths; 0 hands the first death to run_all, so that a lost case is retried once, like one that
 # raised (docker-compose.sweep.yml sets the same for its scheduler).
 ALLOWED_FAILURES = 0
-CONNECT_TIMEOUT_S = 5.0  # how long a --scheduler address may take to answer
+CONNECT_TIMEOUT_S = 10.0  # how long a --scheduler address may take to answer
 
 
 class SchedulerError(RuntimeError):
@@ -152,18 +152,17 @@ class DaskBackend:
 
     def __init__(self, address: str, jobs: int = 2) -> None:
         try:
-            from distributed import Client
+            import distributed  # noqa: F401
         except ImportError as exc:
             raise SchedulerError("dask.distributed is not installed: pip install 'teleop-lab[cluster]'") from exc
         self._cluster = local_cluster(jobs) if address == "local" else None
         if self._cluster is not None:
             address = self._cluster.scheduler_address
-        try:
-            self.client = Client(address, timeout=CONNECT_TIMEOUT_S)
-        except (OSError, TimeoutError, ValueError) as exc:
+        self.client = connect(address, CONNECT_TIMEOUT_S)
+        if self.client is None:
             if self._cluster is not None:
                 self._cluster.close()
-            raise SchedulerError(f"no Dask scheduler answered within {CONNECT_TIMEOUT_S:g} s ({_reason(exc)})") from exc
+            raise SchedulerError(f"no Dask scheduler answered within {CONNECT_TIMEOUT_S:g} s")
         self.dashboard = self.client.dashboard_link or ""
         self._slots_at = float("-inf")
         self._slots = 1
@@ -201,6 +200,29 @@ class DaskBackend:
         self.client.close()
         if self._cluster is not None:
             self._cluster.close()
+
+
+def connect(address: str, timeout: float) -> Any:
+    """A ``distributed.Client`` of the scheduler at ``address``, or None if none answered within ``timeout`` s.
+
+    Raises:
+        SchedulerError: ``address`` is not a scheduler address (``foo``, ``http://...``).
+
+    Tried again until then: a port that a container engine publishes accepts a connection and
+    closes it while the scheduler behind it still starts (``CommClosedError``, not a refusal).
+    """
+    from distributed import Client
+
+    end = time.monotonic() + timeout
+    while True:
+        try:
+            return Client(address, timeout=max(1.0, end - time.monotonic()))
+        except ValueError as exc:  # not an address at all: no use trying again
+            raise SchedulerError(f"not a scheduler address ({exc})") from None
+        except (OSError, TimeoutError):  # CommClosedError is an OSError
+            if time.monotonic() > end:
+                return None
+            time.sleep(0.5)
 
 
 def local_cluster(jobs: int) -> Any:

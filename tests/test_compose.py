@@ -356,9 +356,7 @@ def test_secure_compose_tracks_over_mtls_and_strangers_cannot_publish_to_the_sla
 def test_compose_sweep_cluster_gives_the_csvs_of_this_process(tmp_path: Path) -> None:
     """The same seeded grid on the compose cluster and in this process: byte-identical sweep.csv and
     summary.csv, the workers reached only through the scheduler's port on 127.0.0.1."""
-    from distributed import Client
-
-    from teleop_lab.shared import sweep
+    from teleop_lab.shared import dispatch, sweep
     from teleop_lab.shared.analysis import seedstats
 
     reason = docker_engine() or (None if compose_command() else "no docker compose nor docker-compose")
@@ -376,7 +374,11 @@ def test_compose_sweep_cluster_gives_the_csvs_of_this_process(tmp_path: Path) ->
         st("up", "-d", "--no-build", "--scale", "worker=2", timeout=300)
         published = st("port", "scheduler", "8786").stdout.strip()
         assert published == f"127.0.0.1:{port}", published  # loopback only
-        with Client(f"tcp://127.0.0.1:{port}", timeout=60) as client:
+        # The published port accepts connections before the scheduler behind it listens: connect()
+        # tries again (as teleop sweep does, for its 10 s); here the containers may still be starting.
+        client = dispatch.connect(f"tcp://127.0.0.1:{port}", timeout=300)
+        assert client is not None, "the compose scheduler did not answer within 300 s"
+        with client:
             client.wait_for_workers(2, timeout=300)
             assert sorted(client.nthreads().values()) == [1, 1]
         there = sweep.run_grid(**axes, scheduler=f"tcp://127.0.0.1:{port}", progress=False)  # type: ignore[arg-type]

@@ -158,6 +158,7 @@ def _free_port() -> int:
     (["--mass-mismatches", "-1"], "--mass-mismatches -1: must exceed -1"),
     (["--case-timeout", "0"], "--case-timeout 0: must be > 0 s"),
     (["--scheduler", "tcp://127.0.0.1:{port}"], "--scheduler tcp://127.0.0.1:{port}: no Dask scheduler answered"),
+    (["--scheduler", "http://127.0.0.1:{port}"], "--scheduler http://127.0.0.1:{port}: not a scheduler address"),
 ])
 def test_bad_input_is_one_error_line_exit_2_and_writes_nothing(tmp_path: Path, capsys: pytest.CaptureFixture[str],
                                                               flags: list[str], says: str) -> None:
