@@ -6,8 +6,10 @@ One grid of 5 s cases (``paper-1dof``; ismc, pd and wave at T = 0.5 s; its refer
 included) runs on: this process (the case's own time, no dispatch), a spawn pool of 1 and 2
 processes, and a Dask ``LocalCluster`` of 1 and 2 single-threaded worker processes. Each backend
 first runs one case per worker, untimed (the workers' imports and compiled-code loads), then the
-grid ``--repeats`` times, each timed from its first submission to its last row; the shortest is
-kept (other load on the machine only ever adds time). Per backend:
+grid ``--repeats`` times, each timed from its first submission to its last row; the backends take
+turns, round after round, and each one's shortest run is kept (other load on the machine only ever
+adds time, and a change of it falls on all alike). All backends are open at once, so the idle ones'
+processes (Dask's scheduler and nannies) take a little from the one being timed. Per backend:
 
 - runs/s: cases / wall time;
 - time per case per worker: workers × wall time / cases, what one case costs a worker there;
@@ -48,26 +50,32 @@ def _csv(rows: list[dict[str, object]]) -> bytes:
         return (Path(tmp) / "sweep.csv").read_bytes()
 
 
-def timed(backend: dispatch.Backend, grid: sweep.Grid, workers: int, repeats: int) -> tuple[float, bool, bytes]:
-    """The shortest of ``repeats`` wall times of ``grid`` on ``backend`` (after an untimed case per
-    worker), whether every repeat gave the same sweep.csv, and that file."""
-    warm = sweep.make_grid(["paper-1dof"], ["wave"], [], list(range(100, 100 + workers)), DURATION)
-    sweep.run_sweep(warm, backend, progress=False)
-    walls, csvs = [], set()
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        res = sweep.run_sweep(grid, backend, progress=False)
-        walls.append(time.perf_counter() - t0)
-        if res.failed:
-            raise SystemExit(f"bench: {len(res.failed)} cases failed: {res.retried}")
-        csvs.add(_csv(res.rows))
-    return min(walls), len(csvs) == 1, csvs.pop()
+def timed(backends: dict[tuple[str, int], dispatch.Backend], grid: sweep.Grid,
+          repeats: int) -> dict[tuple[str, int], tuple[float, bool, bytes]]:
+    """Per backend: the shortest of its ``repeats`` wall times of ``grid``, whether every repeat gave
+    the same sweep.csv, and that file. The backends take turns, round after round, so that a change
+    of the machine's other load falls on all of them alike."""
+    for (_, workers), backend in backends.items():  # untimed: one case per worker
+        warm = sweep.make_grid(["paper-1dof"], ["wave"], [], list(range(100, 100 + workers)), DURATION)
+        sweep.run_sweep(warm, backend, progress=False)
+    walls: dict[tuple[str, int], list[float]] = {k: [] for k in backends}
+    csvs: dict[tuple[str, int], set[bytes]] = {k: set() for k in backends}
+    for r in range(repeats):
+        for key, backend in backends.items():
+            t0 = time.perf_counter()
+            res = sweep.run_sweep(grid, backend, progress=False)
+            walls[key].append(time.perf_counter() - t0)
+            if res.failed:
+                raise SystemExit(f"bench: {len(res.failed)} cases failed: {res.retried}")
+            csvs[key].add(_csv(res.rows))
+            print(f"round {r}: {key[0]} x{key[1]}: {walls[key][-1]:.1f} s", file=sys.stderr)
+    return {k: (min(walls[k]), len(csvs[k]) == 1, next(iter(csvs[k]))) for k in backends}
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=2, help="seeds per controller (default: %(default)s)")
-    ap.add_argument("--repeats", type=int, default=2,
+    ap.add_argument("--repeats", type=int, default=3,
                     help="timed runs per backend, the shortest kept: the machine's other load only adds time "
                          "(default: %(default)s)")
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "benchmarks.md",
@@ -79,25 +87,28 @@ def main() -> int:
     grid = sweep.make_grid(["paper-1dof"], CONTROLLERS, [DELAY], list(range(args.seeds)), DURATION)
     n = grid.size
     print(f"{n} cases of {DURATION:g} s", file=sys.stderr)
-    inline_wall, stable, reference = timed(dispatch.InlineBackend(), grid, 1, args.repeats)
-    case_s = inline_wall / n
-    results = [("this process", 1, inline_wall, stable)]
-    for label, make in (("process pool", dispatch.PoolBackend), ("Dask LocalCluster", None)):
+    backends: dict[tuple[str, int], dispatch.Backend] = {("this process", 1): dispatch.InlineBackend()}
+    try:
         for workers in (1, 2):
-            backend = make(workers) if make else dispatch.DaskBackend("local", workers)
-            try:
-                wall, stable, csv = timed(backend, grid, workers, args.repeats)
-            finally:
-                backend.close()
-            results.append((label, workers, wall, stable and csv == reference))
-            print(f"{label} x{workers}: {wall:.1f} s", file=sys.stderr)
+            backends[("process pool", workers)] = dispatch.PoolBackend(workers)
+            backends[("Dask LocalCluster", workers)] = dispatch.DaskBackend("local", workers)
+        measured = timed(backends, grid, args.repeats)
+    finally:
+        for backend in backends.values():
+            backend.close()
+    inline_wall, _, reference = measured[("this process", 1)]
+    case_s = inline_wall / n
+    results = [(label, workers, wall, stable and csv == reference)
+               for (label, workers), (wall, stable, csv) in sorted(measured.items(), key=lambda kv: (
+                   kv[0][0] != "this process", kv[0][0] != "process pool", kv[0][1]))]
     load1 = os.getloadavg()[0]
     lines = [SECTION, "",
              f"Machine: `{describe()}`. Load average (1 min) {load0:.1f} at the start, {load1:.1f} at the end; the "
              f"run took {time.perf_counter() - start:.0f} s. Grid: `paper-1dof`, {', '.join(CONTROLLERS)} at "
              f"T = {DELAY:g} s and their T = 0 references, {args.seeds} seeds: {n} cases of {DURATION:g} s "
              f"simulated each. Wall time from the first submission to the last row, the shortest of {args.repeats} "
-             "runs, after one untimed case per worker (imports, compiled-code loads). A case's own time: this "
+             "runs taken in turns by the backends (all open at once), after one untimed case per worker "
+             "(imports, compiled-code loads). A case's own time: this "
              "process's wall time / cases. "
              "Overhead per case: workers × wall time / cases − the case's own time.", "",
              "| backend | workers | wall (s) | runs/s | time per case per worker (s) | overhead per case (s) "
