@@ -44,6 +44,11 @@ services:
     <<: *image
     entrypoint: [dask, worker]
     # One single-threaded worker process per container: the cases are CPU-bound Python, so a
-    # container is one core's worth; --scale worker=N sets how many.
-    command: [tcp://scheduler:8786, --nworkers, "1", --nthreads, "1", --no-dashboard]
+    # container is one core's worth; --scale worker=N sets how many. No nanny: its
+    # MALLOC_TRIM_THRESHOLD_ slows a case (shared/dispatch.py, WORKER_TUNING), and a dead worker's
+    # container is restarted by the engine (restart: unless-stopped) instead.
+    command: [tcp://scheduler:8786, --no-nanny, --nthreads, "1", --no-dashboard]
+    environment:
+      DASK_DISTRIBUTED__SCHEDULER__ALLOWED_FAILURES: "0"
+      DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED: "False"  # its stack sampling slows a case too
     depends_on: [scheduler]

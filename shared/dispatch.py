@@ -35,6 +35,14 @@ from typing import Any
 # deaths; 0 hands the first death to run_all, so that a lost case is retried once, like one that
 # raised (docker-compose.sweep.yml sets the same for its scheduler).
 ALLOWED_FAILURES = 0
+# A case is a CPU-bound Python loop of short-lived numpy arrays; two defaults of a Dask worker slowed
+# it: the statistical profiler (a stack sample every 10 ms, under the GIL) and the nanny's
+# MALLOC_TRIM_THRESHOLD_=65536 (glibc gives freed memory back at once, and takes it again). Measured
+# (bench/sweep_scale.py's grid, 6 cases on 1 worker, shortest of 3 in turns): 8.89 s with both,
+# 6.55 s without, 6.27 s on a pool process. docker-compose.sweep.yml's workers do the same.
+WORKER_TUNING = {"distributed.worker.profile.enabled": False,
+                 "distributed.nanny.pre-spawn-environ": {"OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1,
+                                                         "OPENBLAS_NUM_THREADS": 1}}
 CONNECT_TIMEOUT_S = 10.0  # how long a --scheduler address may take to answer
 
 
@@ -231,8 +239,9 @@ def local_cluster(jobs: int) -> Any:
     import dask
     from distributed import LocalCluster
 
-    # The scheduler reads the setting when it starts, i.e. inside this block.
-    with dask.config.set({"distributed.scheduler.allowed-failures": ALLOWED_FAILURES}):
+    # The scheduler reads its setting when it starts and the nannies theirs when they spawn the
+    # workers, i.e. inside this block.
+    with dask.config.set({"distributed.scheduler.allowed-failures": ALLOWED_FAILURES, **WORKER_TUNING}):
         # One thread per worker process: the cases are CPU-bound Python, a second thread per
         # process would only contend for its GIL.
         return LocalCluster(n_workers=jobs, threads_per_worker=1, processes=True, host="127.0.0.1",
