@@ -3,7 +3,7 @@
     .venv/bin/python bench/sweep_scale.py [--seeds 2] [--out docs/benchmarks.md]
 
 One grid of 5 s cases (``paper-1dof``; ismc, pd and wave at T = 0.5 s; its references at T = 0
-included) runs on: this process (the case's own time, no dispatch), a spawn pool of 1 and 2
+included) runs on: this process (no dispatch), a spawn pool of 1 and 2
 processes, and a Dask ``LocalCluster`` of 1 and 2 single-threaded worker processes. Each backend
 first runs one case per worker, untimed (the workers' imports and compiled-code loads), then the
 grid ``--repeats`` times, each timed from its first submission to its last row; the backends take
@@ -13,7 +13,8 @@ processes (Dask's scheduler and nannies) take a little from the one being timed.
 
 - runs/s: cases / wall time;
 - time per case per worker: workers × wall time / cases, what one case costs a worker there;
-- overhead per case: that minus the case's own time in this process, and as a ratio of it.
+- overhead per case: that minus the case's own time (the 1-process pool's time per case: a
+  process that does nothing else), and as a ratio of it.
 
 The rows must be the same on every backend (``sweep.csv`` byte for byte); the run says whether
 they were. The table goes into ``docs/benchmarks.md`` as its section ``Sweep scaling``, with the
@@ -96,8 +97,10 @@ def main() -> int:
     finally:
         for backend in backends.values():
             backend.close()
-    inline_wall, _, reference = measured[("this process", 1)]
-    case_s = inline_wall / n
+    reference = measured[("this process", 1)][2]
+    # A case's own time: in a process that does nothing else. Not this process's: it also runs the
+    # open Dask clients' event-loop threads, which take their share of its GIL.
+    case_s = measured[("process pool", 1)][0] / n
     results = [(label, workers, wall, stable and csv == reference)
                for (label, workers), (wall, stable, csv) in sorted(measured.items(), key=lambda kv: (
                    kv[0][0] != "this process", kv[0][0] != "process pool", kv[0][1]))]
@@ -108,8 +111,8 @@ def main() -> int:
              f"T = {DELAY:g} s and their T = 0 references, {args.seeds} seeds: {n} cases of {DURATION:g} s "
              f"simulated each. Wall time from the first submission to the last row, the shortest of {args.repeats} "
              "runs taken in turns by the backends (all open at once), after one untimed case per worker "
-             "(imports, compiled-code loads). A case's own time: this "
-             "process's wall time / cases. "
+             "(imports, compiled-code loads). A case's own time: the 1-process pool's wall time / cases (a "
+             "process that does nothing else; this process also runs the open Dask clients' threads). "
              "Overhead per case: workers × wall time / cases − the case's own time.", "",
              "| backend | workers | wall (s) | runs/s | time per case per worker (s) | overhead per case (s) "
              "| overhead / case's time | sweep.csv as this process's, every repeat |",
@@ -119,12 +122,12 @@ def main() -> int:
         over = per - case_s
         lines.append(f"| {label} | {workers} | {wall:.1f} | {n / wall:.3f} | {per:.3f} | "
                      f"{over:+.3f} | {over / case_s:+.1%} | {'identical' if same else '**differs**'} |")
-    dask2 = next(r for r in results if r[0] == "Dask LocalCluster" and r[1] == 2)
-    pool2 = next(r for r in results if r[0] == "process pool" and r[1] == 2)
-    lines += ["", f"Dask against the pool on 2 workers: {dask2[2] / pool2[2]:.3f}× the pool's wall time. "
-              "With 2 workers on 2 cores the machine's other processes (the client, the scheduler, anything "
-              "else running) take from the workers' share, so the 2-worker rows measure the machine as much as "
-              "the dispatch; the 1-worker rows are the cleaner figure of a case's overhead.", ""]
+    wall = {(label, workers): w for label, workers, w, _ in results}
+    ratios = ", ".join(f"{w} worker{'s' if w > 1 else ''}: "
+                       f"{wall[('Dask LocalCluster', w)] / wall[('process pool', w)]:.3f}×" for w in (1, 2))
+    lines += ["", f"Dask's wall time against the pool's on as many workers: {ratios}. With 2 workers on 2 cores the "
+              "machine's other processes (the client, the scheduler, anything else running) take from the workers' "
+              "share, so the 2-worker rows measure the machine as much as the dispatch.", ""]
     section = "\n".join(lines)
     text = args.out.read_text() if args.out.exists() else ""
     pattern = re.compile(re.escape(SECTION) + r".*?(?=^## |\Z)", re.S | re.M)
