@@ -262,6 +262,7 @@ def test_secure_compose_tracks_over_mtls_and_strangers_cannot_publish_to_the_sla
 # docker-compose.sweep.yml: a Dask scheduler and 2 workers from the same image.
 
 
+@pytest.mark.docker
 @pytest.mark.timeout(1800)
 def test_compose_sweep_cluster_gives_the_csvs_of_this_process(tmp_path: Path) -> None:
     """The same seeded grid on the compose cluster and in this process: byte-identical sweep.csv and
@@ -272,7 +273,7 @@ def test_compose_sweep_cluster_gives_the_csvs_of_this_process(tmp_path: Path) ->
     reason = docker_engine() or (None if compose_command() else "no docker compose nor docker-compose")
     if reason:
         pytest.skip(reason)
-    image = build_image()
+    image = BUILD.image()  # the session's background build (tests/conftest.py)
     project = f"teleop-sweep-test-{os.getpid()}-{int(time.time()) % 100000}"
     port = free_port()
     env = {**os.environ, "COMPOSE_PROJECT_NAME": project, "TELEOP_IMAGE": image,
