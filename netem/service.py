@@ -52,7 +52,11 @@ SETTINGS = ("delay", "jitter", "loss", "seed")
 
 def parse_settings(text: str | bytes, current: ChannelParams) -> ChannelParams:
     """Apply a JSON object of (some) settings to ``current``; raises ValueError naming the field."""
-    changes = parse_object(text, SETTINGS, "config")
+    return apply_settings(parse_object(text, SETTINGS, "config"), current)
+
+
+def apply_settings(changes: dict, current: ChannelParams) -> ChannelParams:
+    """Apply parsed settings (keys of ``SETTINGS``) to ``current``; raises ValueError naming the field."""
     for key, value in changes.items():
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ValueError(f"config.{key} = {value!r}: must be a number")
@@ -218,7 +222,7 @@ class Netem:
                 if self.clock is None:
                     raise ValueError("config.pace: only the lockstep clock has a pace (this proxy runs on real time)")
                 pace = check_pace(pace)
-            new = parse_settings(json.dumps(changes), self.params)
+            new = apply_settings(changes, self.params)
             self.dirs["master/state"].configure(direction(new, "down"))
             self.dirs["slave/state"].configure(direction(new, "up"))
             self.params = new

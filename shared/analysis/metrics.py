@@ -21,7 +21,8 @@ Definitions (the output contract of ``teleop experiment``):
   the caller: :func:`shared.analysis.summary.run_metrics` takes ``BAND_COUNTS`` encoder counts per
   sample (``3 Δ / Ts``: the backward difference's own error is up to ``Δ / Ts``). From an initial
   error (``observer.initial_error``) it is the finite-time convergence the observer promises; the
-  run's length if it never gets there; nan without a band.
+  time of the last judged sample (the run's last, or the one before the first contact) if the
+  error is outside the band there; nan without a band.
 - ``manifold_rms``: RMS of the residual ``I_e`` (eq. 7) after ``settle_s``, outside watchdog holds.
 - ``chattering_rms``: per joint, the RMS of the slave's torque ``u_s`` about its centred moving
   average over ``CHATTER_WINDOW_S`` (50 ms), after ``settle_s``: the part of the torque that
@@ -92,7 +93,8 @@ def chattering(u: np.ndarray, mask: np.ndarray, dt: float, window_s: float = CHA
     slow = moving_average(u, width)
     rms = [_rms(c) for c in (u - slow)[inside].T]
     rms_slow = [_rms(c) for c in slow[inside].T]
-    return rms, [r / np.hypot(r, a) if np.hypot(r, a) > 0 else float("nan") for r, a in zip(rms, rms_slow, strict=True)]
+    total = [float(np.hypot(r, a)) for r, a in zip(rms, rms_slow, strict=True)]
+    return rms, [r / h if h > 0 else float("nan") for r, h in zip(rms, total, strict=True)]
 
 
 def received_reference(s: dict[str, np.ndarray], K_p: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
