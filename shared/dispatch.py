@@ -24,6 +24,7 @@ Backends:
 from __future__ import annotations
 
 import multiprocessing as mp
+import threading
 import time
 import uuid
 from collections import deque
@@ -39,7 +40,9 @@ ALLOWED_FAILURES = 0
 # it: the statistical profiler (a stack sample every 10 ms, under the GIL) and the nanny's
 # MALLOC_TRIM_THRESHOLD_=65536 (glibc gives freed memory back at once, and takes it again). Measured
 # (bench/sweep_scale.py's grid, 6 cases on 1 worker, shortest of 3 in turns): 8.89 s with both,
-# 6.55 s without, 6.27 s on a pool process. docker-compose.sweep.yml's workers do the same.
+# 6.55 s without, 6.27 s on a pool process; that bench then also waited through the wrong client
+# (see DaskBackend.wait), which added up to 0.5 s a case to both figures. docker-compose.sweep.yml's
+# workers do the same.
 WORKER_TUNING = {"distributed.worker.profile.enabled": False,
                  "distributed.nanny.pre-spawn-environ": {"OMP_NUM_THREADS": 1, "MKL_NUM_THREADS": 1,
                                                          "OPENBLAS_NUM_THREADS": 1}}
@@ -59,6 +62,10 @@ class Outcome:
     error: str = ""
     attempts: int = 1
     reasons: list[str] = field(default_factory=list)  # every failed attempt's reason, in order
+    # The successful attempt's seconds: its function's run on the worker (its own clock), and from its
+    # submission to its value in run_all's hands. Their difference is what dispatching it cost. nan if failed.
+    run_s: float = float("nan")
+    turnaround_s: float = float("nan")
 
 
 class CaseError(RuntimeError):
@@ -79,10 +86,11 @@ def _reason(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {lines[0]}" if lines else type(exc).__name__
 
 
-def guarded(fn: Callable[[Any], Any], arg: Any) -> Any:
-    """``fn(arg)`` on a worker, its exception, if any, as a :class:`CaseError`."""
+def guarded(fn: Callable[[Any], Any], arg: Any) -> tuple[Any, float]:
+    """``fn(arg)`` on a worker and the seconds it took there; its exception, if any, as a :class:`CaseError`."""
+    t0 = time.perf_counter()
     try:
-        return fn(arg)
+        return fn(arg), time.perf_counter() - t0
     except Exception as exc:
         raise CaseError(_reason(exc)) from None
 
@@ -174,6 +182,11 @@ class DaskBackend:
         self.dashboard = self.client.dashboard_link or ""
         self._slots_at = float("-inf")
         self._slots = 1
+        # Set by each of this client's futures as it finishes. Not distributed.wait: that waits through
+        # the process's *default* client, the newest one, and a future of another client is then seen
+        # only when the wait times out (measured: 0.15 s median, 0.43 s p90 per case with a second
+        # LocalCluster open, 0.018 s without).
+        self._finished = threading.Event()
 
     @property
     def slots(self) -> int:
@@ -185,15 +198,16 @@ class DaskBackend:
         return self._slots
 
     def submit(self, fn: Callable[[Any], Any], arg: Any, key: str) -> Any:
-        return self.client.submit(guarded, fn, arg, pure=False, key=key)
+        future = self.client.submit(guarded, fn, arg, pure=False, key=key)
+        future.add_done_callback(lambda _: self._finished.set())
+        return future
 
     def wait(self, handles: list[Any], timeout: float) -> None:
-        from distributed import wait
-
-        try:
-            wait(handles, timeout=timeout, return_when="FIRST_COMPLETED")
-        except TimeoutError:
-            pass
+        # A future done before the wait returns at once; one that finishes later sets the event. A set
+        # lost to the clear below belongs to a future already done, which the caller's done() sees.
+        if not any(h.done() for h in handles):
+            self._finished.wait(timeout)
+        self._finished.clear()
 
     def done(self, handle: Any) -> bool:
         return handle.done()
@@ -277,7 +291,7 @@ def run_all(backend: Backend, fn: Callable[[Any], Any], items: Iterable[tuple[Ha
         Every case's final outcome, in completion order.
     """
     ready: deque[tuple[Hashable, Any, int, list[str]]] = deque((k, a, 1, []) for k, a in items)
-    flight: dict[int, tuple[Any, Hashable, Any, int, list[str], float]] = {}
+    flight: dict[int, tuple[Any, Hashable, Any, int, list[str], float, float]] = {}
     outcomes: list[Outcome] = []
     serial = 0
     # Unique on the cluster: a key a scheduler still holds (an earlier sweep's, another client's)
@@ -300,22 +314,25 @@ def run_all(backend: Backend, fn: Callable[[Any], Any], items: Iterable[tuple[Ha
         while ready and len(flight) < backend.slots:
             key, arg, attempt, reasons = ready.popleft()
             serial += 1
+            submitted = time.monotonic()
             # The task's name on the dashboard: the case's own (a Task's folder name) and its try.
             handle = backend.submit(fn, arg, f"{getattr(key, 'name', key)}-{run}-{serial}-try{attempt}")
-            flight[serial] = (handle, key, arg, attempt, reasons, time.monotonic() + timeout)
+            flight[serial] = (handle, key, arg, attempt, reasons, submitted + timeout, submitted)
         if not flight:
             continue
         backend.wait([f[0] for f in flight.values()], 0.5)
         now = time.monotonic()
-        for sid, (handle, key, arg, attempt, reasons, deadline) in list(flight.items()):
+        for sid, (handle, key, arg, attempt, reasons, deadline, submitted) in list(flight.items()):
             if backend.done(handle):
                 del flight[sid]
                 try:
-                    value = backend.result(handle)
+                    value, run_s = backend.result(handle)
                 except Exception as exc:  # raised in the case, or its worker died (KilledWorker)
                     failed(key, arg, attempt, reasons, _reason(exc))
                 else:
-                    finish(Outcome(key, value, "", attempt, reasons))
+                    # Its value is here now (a cluster's result() fetches it from the worker): an upper
+                    # bound on its dispatch when cases of one wait were handled before it.
+                    finish(Outcome(key, value, "", attempt, reasons, run_s, time.monotonic() - submitted))
             elif backend.deadlines and now > deadline:
                 del flight[sid]
                 backend.cancel(handle)

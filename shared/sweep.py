@@ -284,6 +284,8 @@ class SweepResult:
     retried: dict[str, list[str]] = field(default_factory=dict)  # case -> the reason of each failed attempt
     failed: list[str] = field(default_factory=list)
     dashboard: str = ""
+    # case -> (seconds it ran on its worker, seconds from its submission to its row here): see dispatch.Outcome.
+    timing: dict[str, tuple[float, float]] = field(default_factory=dict)
 
 
 def _where(grid: Grid, task: Task) -> str:
@@ -317,6 +319,7 @@ def run_sweep(grid: Grid, backend: dispatch.Backend, progress: bool = True, reco
             series = None
         else:
             v = out.value
+            result.timing[_where(grid, task)] = (out.run_s, out.turnaround_s)
             result.rows.append(v["row"])
             series = v["series"]
             if record_dir is not None:

@@ -113,6 +113,26 @@ def test_a_stuck_case_times_out_twice_and_fails() -> None:
     assert outs[0].reasons == ["timed out after 0.5 s (the case's deadline)"] * 2 == [outs[0].error] * 2
 
 
+def test_a_finished_case_wakes_its_own_client_with_another_client_open(cluster: Any) -> None:
+    # distributed.wait goes through the newest client of the process; a second one open made a case of
+    # the first seen only at the end of the wait's timeout. 60 s here: a case of time.sleep(0) that
+    # takes half of that is that bug, not a slow host.
+    backend = dispatch.DaskBackend(cluster.scheduler_address)
+    other = dispatch.DaskBackend("local", 1)  # the newest: the process's default client
+    try:
+        handle = backend.submit(time.sleep, 0, "wake-1")
+        t0 = time.monotonic()
+        backend.wait([handle], 60.0)
+        assert backend.done(handle) and time.monotonic() - t0 < 30.0
+        outs = dispatch.run_all(backend, time.sleep, [("nap", 0)], timeout=60.0)
+    finally:
+        other.close()
+        backend.close()
+    # Its own time on the worker and its turnaround here, one inside the other.
+    assert len(outs) == 1 and not outs[0].error
+    assert 0.0 <= outs[0].run_s <= outs[0].turnaround_s < 30.0
+
+
 def test_inline_sweep_writes_a_raising_case_as_failed_rows(tmp_path: Path) -> None:
     rows = sweep.run_grid(str(_bad_robot(tmp_path)), ["pd"], [0.1], [0, 1], duration=1.0, jobs=1, progress=False)
     assert len(rows) == 4 and {r["status"] for r in rows} == {"failed"} and not any(r["stable"] for r in rows)
