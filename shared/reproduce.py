@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -30,9 +31,11 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
+from tqdm import tqdm  # noqa: E402
 
+from teleop_lab.shared import dispatch  # noqa: E402
 from teleop_lab.shared.analysis import metrics as M  # noqa: E402
-from teleop_lab.shared.analysis import stability  # noqa: E402
+from teleop_lab.shared.analysis import seedstats, stability  # noqa: E402
 from teleop_lab.shared.analysis.figures import (  # noqa: E402
     dash,
     force_unit,
@@ -42,9 +45,10 @@ from teleop_lab.shared.analysis.figures import (  # noqa: E402
     shade,
 )
 from teleop_lab.shared.analysis.metrics import channel_energy, delayed  # noqa: E402
+from teleop_lab.shared.factory import matrix  # noqa: E402
 from teleop_lab.shared.results import Result  # noqa: E402
 from teleop_lab.shared.scenario import Scenario, load  # noqa: E402
-from teleop_lab.shared.sweep import run_case  # noqa: E402
+from teleop_lab.shared.sweep import CASE_TIMEOUT_S, run_case  # noqa: E402
 
 MASTER, SLAVE, EST1, EST2 = "tab:blue", "tab:red", "tab:green", "k"
 MAX_POINTS = 5000
@@ -52,6 +56,11 @@ MAX_POINTS = 5000
 #: metrics.CHATTER_WINDOW_S is at most this share of it (metrics.chattering): a fifth leaves the
 #: motion's own torque dominant.
 CHATTER_FREE_SHARE = 0.2
+#: One curve "lies on" another when the RMS of their difference is at most this share of the other's RMS.
+LIES_ON_NRMSE = 0.1
+#: The estimate "smooths over" the jump of the acceleration at contact onset when its peak in the first
+#: 50 ms of contact (metrics.contact_onset) is below this share of the true acceleration's peak.
+SMOOTHED_PEAK = 0.5
 
 
 @dataclass(frozen=True)
@@ -105,12 +114,12 @@ CAPTIONS = {
 # --- running -------------------------------------------------------------------------------------
 
 
-def scenario_of(case: Case, feedforward: str, quick: bool) -> Scenario:
+def scenario_of(case: Case, feedforward: str, quick: bool, extra: dict[str, object] | None = None) -> Scenario:
     over: dict[str, object] = {"feedforward": feedforward, "controller": "ismc"}
     if quick:
         over["duration"] = case.quick_s
         over |= dict(case.quick)
-    return load(case.scenario, over)
+    return load(case.scenario, over | (extra or {}))
 
 
 def run_all(quick: bool, log: bool = True) -> dict[tuple[str, str], Result]:
@@ -124,6 +133,51 @@ def run_all(quick: bool, log: bool = True) -> dict[tuple[str, str], Result]:
                       file=sys.stderr, flush=True)
             out[(case.key, ff)] = run_case(sc)
     return out
+
+
+#: Seeds per case and feed-forward behind every comparison of results.md (``--seeds``).
+SEEDS = 20
+#: What each seeded run reports (case_metrics' names): the comparisons of results.md are made of them.
+SEED_METRICS = ("tracking_nrmse_free", "vel_rmse_obs", "vel_rmse_fd")
+
+
+def seed_case(job: tuple[str, str, bool, int]) -> dict[str, float]:
+    """One seeded run of a case (on a worker): ``(case key, feed-forward, quick, seed)`` -> its SEED_METRICS
+    (NaN if it diverged)."""
+    key, ff, quick, seed = job
+    case = next(c for c in CASES if c.key == key)
+    sc = scenario_of(case, ff, quick, {"seed": seed})
+    r = run_case(sc)
+    if r.error:
+        return dict.fromkeys(SEED_METRICS, math.nan)
+    m = case_metrics(r)
+    return {k: float(m[k]) for k in SEED_METRICS}  # type: ignore[arg-type]
+
+
+def run_seeds(quick: bool, seeds: int, jobs: int) -> dict[tuple[str, str], dict[str, seedstats.Interval]]:
+    """Every case and feed-forward over seeds ``0 … seeds − 1`` (the operator's and the sensors' draws,
+    ``shared/seeds.py``), on ``jobs`` processes: per ``(case, feed-forward)`` the interval of each of
+    SEED_METRICS."""
+    items = [((c.key, ff, s), (c.key, ff, quick, s)) for c in CASES for ff in ("exact", "paper") for s in range(seeds)]
+    backend = dispatch.InlineBackend() if jobs <= 1 else dispatch.PoolBackend(jobs)
+    bar = tqdm(total=len(items), desc="seeds", unit="run", file=sys.stderr)
+
+    def done(out: dispatch.Outcome) -> list:
+        bar.update()
+        return []
+
+    try:
+        outcomes = dispatch.run_all(backend, seed_case, items, CASE_TIMEOUT_S, on_done=done)
+    finally:
+        backend.close()
+        bar.close()
+    values: dict[tuple[str, str], dict[str, list[float]]] = {}
+    for out in outcomes:
+        key, ff, _ = out.key  # type: ignore[misc]
+        row = out.value if not out.error else dict.fromkeys(SEED_METRICS, math.nan)
+        for k in SEED_METRICS:
+            values.setdefault((key, ff), {}).setdefault(k, []).append(row[k])
+    return {cell: {k: seedstats.interval(v) for k, v in ms.items()} for cell, ms in values.items()}
 
 
 # --- figures -------------------------------------------------------------------------------------
@@ -354,6 +408,9 @@ def case_metrics(r: Result) -> dict[str, object]:
     E = channel_energy(s, r.scenario.dt)
     shift = int(round(r.scenario.channel.delay / r.scenario.dt))
     e = s["q_s"] - delayed(s["q_m"], shift)
+    n = s["q_m"].shape[1] if s["q_m"].ndim == 2 else 1
+    after = s["t"] >= s["t"][0] + 1.0  # the settling time of metrics.compute
+    free = after & ~np.any(s["f_e_true"] != 0.0, axis=1)
     return {
         "tracking_nrmse": m["tracking_nrmse"], "tracking_nrmse_free": m["tracking_nrmse_free"],
         "tracking_max_error": m["tracking_max_error"], "tracking_rmse": m["tracking_rmse"],
@@ -370,6 +427,13 @@ def case_metrics(r: Result) -> dict[str, object]:
         "u_s_roughness": _roughness(s["u_s"]), "u_m_roughness": _roughness(s["u_m"]),
         "chattering_rms": max(m["chattering_rms"]), "chattering_share": max(m["chattering_share"]),
         "master_bounce": _bounce(s),
+        **{f"{k}_free": v for k, v in M.derivative_tracking(s, K_p=matrix(r.scenario.slave.K_p, n, "slave.K_p"),
+                                                              delay_s=r.scenario.channel.delay, dt=r.scenario.dt,
+                                                              mask=free).items()},
+        **{f"onset_{k}": v for k, v in M.contact_onset(s, r.scenario.dt).items()},
+        "obs_band": m["observer_band"], "dq_s_rms": float(np.sqrt(np.mean(s["dq_s"] ** 2))),
+        **{f"vel_err_peak_{k}": v for k, v in M.velocity_error_peaks(s).items()},
+        "duration_s": float(s["t"][-1] - s["t"][0] + r.scenario.dt),
     }
 
 
@@ -435,7 +499,7 @@ def provenance() -> str:
 
 
 def write_results(runs: dict[tuple[str, str], Result], figs: dict[str, dict[str, object]], path: Path,
-                  quick: bool) -> None:
+                  quick: bool, seeds: dict[tuple[str, str], dict[str, seedstats.Interval]]) -> None:
     cm = {k: case_metrics(r) for k, r in runs.items()}
     ll = llewellyn_facts()
     commit = provenance()
@@ -479,9 +543,33 @@ def write_results(runs: dict[tuple[str, str], Result], figs: dict[str, dict[str,
     def g(key: str, ff: str, metric: str) -> float:
         return float(cm[(key, ff)].get(metric, math.nan))  # type: ignore[arg-type]
 
+    n = min((iv.n for cell in seeds.values() for iv in cell.values()), default=0)
+    add(f"## Over {n} seeds")
+    add("")
+    add(f"The runs above are one draw of the operator's force and the sensors' noise. Every comparison below and in "
+        f"the figures' sentences is made over seeds 0 … {n - 1} of each case (`--seeds`): the mean and its 95 % "
+        "Student-t interval (`shared/analysis/seedstats.py`); a difference is said only where the two intervals "
+        "separate, else *not resolved*. Velocity RMSE: the worse joint.")
+    add("")
+    add("| case | NRMSE free, eq. 9 exact | NRMSE free, as printed | vel RMSE observer | vel RMSE FD + 20 Hz |")
+    add("|---|---|---|---|---|")
+    for case in CASES:
+        ex, pr = seeds[(case.key, "exact")], seeds[(case.key, "paper")]
+        add(f"| {case.label} | {_iv(ex['tracking_nrmse_free'])} | {_iv(pr['tracking_nrmse_free'])} | "
+            f"{_iv(ex['vel_rmse_obs'])} | {_iv(ex['vel_rmse_fd'])} |")
+    add("")
+    for case in CASES:
+        ex, pr = seeds[(case.key, "exact")], seeds[(case.key, "paper")]
+        ff = seedstats.compare_sentence("NRMSE free", "eq. 9 exact", ex["tracking_nrmse_free"], "as printed",
+                                        pr["tracking_nrmse_free"])[0]
+        obs = seedstats.compare_sentence("velocity RMSE", "the observer", ex["vel_rmse_obs"], "FD + 20 Hz",
+                                         ex["vel_rmse_fd"])[0]
+        add(f"- {case.label}: {ff} {obs[0].upper()}{obs[1:]}")
+    add("")
+
     add("## The figures, one by one")
     add("")
-    sentences = _figure_sentences(cm, g)
+    sentences = _figure_sentences(cm, g, seeds)
     for name in sorted(figs):
         meta = figs[name]
         add(f"- **Fig. {meta['figure']}** (`{name}`): paper caption: *{meta['caption']}* — "
@@ -506,21 +594,40 @@ def write_results(runs: dict[tuple[str, str], Result], figs: dict[str, dict[str,
         add(f"| {case.label} | {_f(a)} | {_f(b)} | {_f(b / a if a else math.nan, 3)} | "
             f"{_f(g(case.key, 'exact', 'manifold_rms'))} | {_f(g(case.key, 'paper', 'manifold_rms'))} |")
     add("")
-    def ratio(c: Case) -> float:
-        a = g(c.key, "exact", "tracking_nrmse_free")
-        return g(c.key, "paper", "tracking_nrmse_free") / a if a > 0 else math.nan
+    n_seeds = min((iv.n for cell in seeds.values() for iv in cell.values()), default=0)
+
+    def nrmse(c: Case, ff: str) -> seedstats.Interval:
+        return seeds[(c.key, ff)]["tracking_nrmse_free"]
+
+    def ratio(c: Case) -> float:  # of the seeds' means
+        a = nrmse(c, "exact").mean
+        return nrmse(c, "paper").mean / a if a > 0 else math.nan
+
+    def apart(c: Case) -> bool:
+        return seedstats.compare_sentence("NRMSE free", "exact", nrmse(c, "exact"), "printed", nrmse(c, "paper"))[1]
 
     ratios = [ratio(c) for c in CASES if math.isfinite(ratio(c))]
     worst = max(CASES, key=lambda c: ratio(c) if math.isfinite(ratio(c)) else -1.0)
-    close = [c.label for c in CASES if abs(ratio(c) - 1) < 0.1]
-    add(f"The printed eq. 9 changes the free-motion tracking error by a factor {min(ratios):.3g} to "
-        f"{max(ratios):.3g}; the largest is in {worst.label}. "
-        + (f"In {', '.join(close)} the two are within 10 %. " if close else "")
-        + "The integral sliding mode absorbs the missing term `K_p M̄_m⁻¹ J^T f_h^d` as a disturbance "
-        "(`K_i ∫sign(I_e)` grows to cancel it, at the price of a larger `I_e`), and how well depends on `K_i`: "
-        "Table 1's `k_i = 1` leaves most of it as tracking error, Table 2's `K_i = diag(10, 35)` rejects most of "
-        "it (our reading of why; the ratio per case is the measurement). This is how the paper's experiments "
-        "could look right with the printed law.")
+    same = [c.label for c in CASES if not apart(c)]
+
+    def by_table(prefix: str) -> str:
+        cs = [c for c in CASES if c.key.startswith(prefix) and math.isfinite(ratio(c))]
+        if not cs:
+            return "no case ran"
+        rs = [ratio(c) for c in cs]
+        span = f"{min(rs):.3g}×" if len(rs) == 1 else f"{min(rs):.3g}× to {max(rs):.3g}×"
+        return (f"{span} the exact law's (means over {n_seeds} seeds); the intervals separate in "
+                f"{sum(apart(c) for c in cs)} of its {len(cs)} cases")
+
+    add(f"Over {n_seeds} seeds per case (the table of *Over {n_seeds} seeds* above), the printed eq. 9 changes the "
+        f"mean free-motion tracking error by a factor {min(ratios):.3g} to {max(ratios):.3g}; the largest is in "
+        f"{worst.label}. "
+        + (f"In {'; '.join(same)} the seeds do not resolve a difference (the 95 % intervals overlap). " if same
+           else "")
+        + "The missing term `K_p M̄_m⁻¹ J^T f_h^d` enters the slave's sliding variable as a disturbance that "
+        "`K_i ∫sign(I_e)` (eq. 10–11) works against. With Table 1's `k_i = 1` (case 1) the printed law's error is "
+        f"{by_table('1dof')}; with Table 2's `K_i = diag(10, 35)` (case 2) it is {by_table('2dof')}. `K_i` is "
+        "not varied here, so these runs do not say whether `K_i` is what makes the difference.")
     add("")
     add("### Llewellyn's criterion (eq. 39) does not hold at the paper's own delay")
     add("")
@@ -599,7 +706,11 @@ TABLE2_NOTES = [
 ]
 
 
-def _figure_sentences(cm: dict, g) -> dict[str, str]:  # noqa: ANN001
+def _iv(iv: seedstats.Interval) -> str:
+    return f"{_f(iv.mean)} [{_f(iv.lo)}, {_f(iv.hi)}]" if iv.resolved else f"{_f(iv.mean)} (n = {iv.n})"
+
+
+def _figure_sentences(cm: dict, g, seeds: dict) -> dict[str, str]:  # noqa: ANN001
     """One sentence per figure: what matches the paper's text and what does not.
 
     The verdicts are computed from the runs (which estimator is better, which case is smoother),
@@ -609,11 +720,17 @@ def _figure_sentences(cm: dict, g) -> dict[str, str]:  # noqa: ANN001
 
     def obs_vs_fd(key: str) -> str:
         o, f = g(key, "exact", "vel_rmse_obs"), g(key, "exact", "vel_rmse_fd")
-        # Only what the two numbers say: which error is lower (the reason is not measured here).
-        verdict = ("the observer's is the lower, as the paper's claim has it" if o < f else
-                   "finite differences + 20 Hz low-pass have the lower error here, unlike the paper's claim "
-                   "that the observer 'overcomes noisy measurements'")
-        return f"observer velocity error {_f(o)} rad/s RMS against {_f(f)} for finite differences: {verdict}"
+        io, i_f = seeds[(key, "exact")]["vel_rmse_obs"], seeds[(key, "exact")]["vel_rmse_fd"]
+        # Only what the intervals say: which error is lower over the seeds (the reason is not measured here).
+        if io.resolved and i_f.resolved and io.hi < i_f.lo:
+            verdict = "the observer's is the lower, as the paper's claim has it"
+        elif io.resolved and i_f.resolved and i_f.hi < io.lo:
+            verdict = ("finite differences + 20 Hz low-pass have the lower error, unlike the paper's claim that "
+                       "the observer 'overcomes noisy measurements'")
+        else:
+            verdict = "not resolved (the intervals overlap)"
+        return (f"observer velocity error {_f(o)} rad/s RMS against {_f(f)} for finite differences in this run; over "
+                f"{io.n} seeds {_iv(io)} against {_iv(i_f)}: {verdict}")
 
     def contact(key: str) -> str:
         c = g(key, "exact", "contact_time_s")
@@ -628,14 +745,59 @@ def _figure_sentences(cm: dict, g) -> dict[str, str]:  # noqa: ANN001
         return (f"matches the paper's smooth control signals: {measured}" if share <= CHATTER_FREE_SHARE else
                 f"differs: the paper's control signals show no chattering; here {measured}")
 
+    def lies_on(key: str) -> str:
+        # Position, velocity and acceleration of the slave against the delayed master's, out of contact.
+        parts = [(what, g(key, "exact", metric)) for what, metric in (
+            ("position", "tracking_nrmse_free"), ("velocity", "velocity_nrmse_free"),
+            ("acceleration", "acceleration_nrmse_free"))]
+        on = [w for w, v in parts if v <= LIES_ON_NRMSE]
+        off = [w for w, v in parts if not v <= LIES_ON_NRMSE]
+        numbers = ", ".join(f"{w} {_f(v)}" for w, v in parts)
+
+        def words(names: list[str]) -> str:
+            return " and ".join([", ".join(names[:-1]), names[-1]] if len(names) > 1 else names)
+
+        head = (f"matches: the slave's {words(on)} {'lie' if len(on) > 1 else 'lies'} on the master's" if on else
+                "differs: none of the slave's position, velocity and acceleration lies on the master's")
+        tail = f"; differs: its {words(off)} {'do' if len(off) > 1 else 'does'} not" if on and off else ""
+        return (f"{head}{tail} (NRMSE out of contact: {numbers}; lying on means ≤ {LIES_ON_NRMSE:g})")
+
+    def tracks_velocity(key: str) -> str:
+        v = g(key, "exact", "velocity_nrmse_free")
+        verdict = "matches" if v <= LIES_ON_NRMSE else "differs"
+        return (f"{verdict}: the slave's velocity against the delayed master's has NRMSE {_f(v)} out of contact "
+                f"(tracking means ≤ {LIES_ON_NRMSE:g})")
+
+    def estimate_on_truth(key: str) -> str:
+        e, rms = g(key, "exact", "vel_rmse_obs"), g(key, "exact", "dq_s_rms")
+        ratio = e / rms if rms > 0 else float("nan")
+        return (f"the observer's estimate {'lies' if ratio <= LIES_ON_NRMSE else 'does not lie'} on the true "
+                f"velocity (error RMS {_f(ratio, 3)} of the velocity's RMS; lying on means ≤ {LIES_ON_NRMSE:g})")
+
+    def onset(key: str) -> str:
+        true, hat, lag = (g(key, "exact", f"onset_{k}") for k in ("peak_true", "peak_hat", "lag_s"))
+        if not true > 0:
+            return "No contact in this run: the contact onset is not judged"
+        verdict = (f"the estimate smooths over the jump (its peak below {SMOOTHED_PEAK:g} of the true one)"
+                   if hat < SMOOTHED_PEAK * true else
+                   f"the estimate follows the jump (its peak at least {SMOOTHED_PEAK:g} of the true one)")
+        return (f"In the first 50 ms of contact the true acceleration peaks at {_f(true)} rad/s², the "
+                f"observer's estimate at {_f(hat)} rad/s², {_f(abs(lag) * 1e3, 3)} ms "
+                f"{'earlier' if lag < 0 else 'later'}: {verdict}")
+
+    def peaking(key: str) -> str:
+        free, hit, band = (g(key, "exact", k) for k in ("vel_err_peak_free", "vel_err_peak_contact", "obs_band"))
+        verdict = ("matches: the velocity estimate shows no peaking" if free <= band else
+                   "differs: the velocity estimate peaks")
+        after = f"; from the first contact on it reaches {_f(hit)} rad/s" if hit == hit else ""
+        return (f"{verdict} (its largest error before the first contact is {_f(free)} rad/s against the band of 3 "
+                f"encoder counts per sample, {_f(band)} rad/s; no peaking means within the band{after})")
+
     r1, r2 = g(c1d, "exact", "u_s_roughness"), g(c2, "exact", "u_s_roughness")
     smoother = ("matches: case 2's slave control is smoother than case 1's, as the paper says" if r2 < r1 else
                 "differs: the paper finds case 2's slave control smoother than case 1's; here it is not")
     return {
-        "fig03.png": (f"matches: without delay the slave's position, velocity and acceleration lie on the "
-                      f"master's (NRMSE {_f(g(c1, 'exact', 'tracking_nrmse_free'))} out of contact), and the "
-                      f"loop stays stable {contact(c1)}. The paper's sensor curves are noisy, the simulator's "
-                      f"are exact; {obs_vs_fd(c1)}."),
+        "fig03.png": f"{lies_on(c1)}; the loop stays stable {contact(c1)}; {obs_vs_fd(c1)}.",
         "fig04.png": (f"matches: with `T = 2 s` the slave reproduces the master's motion 2 s later (NRMSE "
                       f"{_f(g(c1d, 'exact', 'tracking_nrmse_free'))} out of contact, "
                       f"{_f(g(c1d, 'exact', 'tracking_nrmse'))} with contact counted, where the stop holds the "
@@ -648,29 +810,27 @@ def _figure_sentences(cm: dict, g) -> dict[str, str]:  # noqa: ANN001
         "fig06.png": (f"matches: the estimation errors are small and centred at zero once the observer's gates "
                       f"are open ({_f(g(c1d, 'exact', 'obs_gates_s'), 3)} s): velocity "
                       f"{_f(g(c1d, 'exact', 'vel_rmse_obs'))} rad/s, acceleration "
-                      f"{_f(g(c1d, 'exact', 'acc_rmse_obs'))} rad/s² RMS; the acceleration error shows the "
-                      f"quantised encoder's steps, which the paper's scale would hide."),
+                      f"{_f(g(c1d, 'exact', 'acc_rmse_obs'))} rad/s² RMS."),
         "fig08.png": (f"matches: at `T = 2 s` the slave follows the master's joints 2 s late, the contact force "
                       f"rises when the slave reaches the wall and reaches the master 2 s later "
                       f"({_f(g(c2, 'exact', 'contact_time_s'), 3)} s of contact; NRMSE out of contact "
                       f"{_f(g(c2, 'exact', 'tracking_nrmse_free'))}). Differs: the paper's contact is at "
-                      f"149–154 s of a long manual run; here a push of a few seconds. 'Estimated (black)' is drawn "
+                      f"149–154 s of a long manual run; here the first contact is at "
+                      f"{_f(g(c2, 'exact', 'onset_onset_s'), 3)} s of a {_f(g(c2, 'exact', 'duration_s'), 3)} s run. "
+                      f"'Estimated (black)' is drawn "
                       f"as the encoder's reading. The paper's 'bouncing' of the master when `f_e` arrives while "
                       f"the operator is idle: the master's speed then peaks at "
                       f"{_f(g(c2, 'exact', 'master_bounce'))} rad/s."),
-        "fig09.png": (f"matches: the slave's velocity tracks the delayed master's, and the observer's estimate "
-                      f"lies on the true velocity; {obs_vs_fd(c2)}."),
-        "fig10.png": (f"matches: the observer's acceleration follows the slave's (RMS error "
-                      f"{_f(g(c2, 'exact', 'acc_rmse_obs'))} rad/s²); `fig10_zoom.png` is the bottom zoom. "
-                      "Differs: the true acceleration jumps at contact onset (wall stiffness), which the "
-                      "observer's third stage smooths over a few samples."),
+        "fig09.png": (f"{tracks_velocity(c2)}; {estimate_on_truth(c2)}; {obs_vs_fd(c2)}."),
+        "fig10.png": (f"the observer's acceleration error is {_f(g(c2, 'exact', 'acc_rmse_obs'))} rad/s² RMS; "
+                      f"`fig10_zoom.png` is the bottom zoom. {onset(c2)}."),
         "fig10_zoom.png": "the zoomed bottom panel of Fig. 10: slave acceleration and its estimate over one second.",
         "fig11.png": (f"{chatter(c2)}. {smoother[0].upper()}{smoother[1:]} (sample-to-sample change of `u_s` "
                       f"relative to its RMS: {_f(r2)} in case 2, "
                       f"{_f(r1)} in case 1 at `T = 2 s`). The paper attributes the difference to the virtual "
-                      f"master's noise-free signals; in simulation both masters are noise-free, so what remains "
-                      f"is the encoder's quantisation through the observer and the slave's dynamics."),
-        "fig12.png": (f"matches: the velocity estimate shows no peaking after convergence; {obs_vs_fd(c2)}. "
+                      f"master's noise-free signals; in simulation both masters' states are exact, so that cause "
+                      f"is absent here, and what makes the difference here is not measured."),
+        "fig12.png": (f"{peaking(c2)}; {obs_vs_fd(c2)}. "
                       f"Differs: the paper also plots a position error; the observer's position error is at the "
                       f"encoder's resolution (48 µrad) and is not drawn."),
         "fig13.png": (f"matches: with a sinusoidal `f_h` and `T = 250 ms` the slave traces the master's motion "
@@ -687,6 +847,10 @@ def main(argv: list[str] | None = None) -> int:
 
     ap = parser("teleop reproduce", __doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="a few seconds per case (CI)")
+    ap.add_argument("--seeds", type=int, default=None,
+                    help=f"seeds per case behind every comparison (default: {SEEDS}; 2 with --quick)")
+    ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
+                    help="processes for the seeded runs (default: this machine's cores, %(default)s)")
     ap.add_argument("--out", type=Path, default=Path("docs"),
                     help="folder for results.md; figures go to OUT/figures (default: %(default)s)")
     args = ap.parse_args(argv)
@@ -700,6 +864,7 @@ def main(argv: list[str] | None = None) -> int:
     figs = draw_paper_figures(runs, figdir)
     extra = {"feedforward.png": draw_feedforward(runs, figdir), "llewellyn.png": draw_llewellyn(figdir)}
     (figdir / "figures.json").write_text(json.dumps({**figs, **extra}, indent=2) + "\n")
-    write_results(runs, figs, args.out / "results.md", args.quick)
+    seeds = run_seeds(args.quick, args.seeds if args.seeds is not None else (2 if args.quick else SEEDS), args.jobs)
+    write_results(runs, figs, args.out / "results.md", args.quick, seeds)
     print(f"wrote {len(figs) + len(extra)} figures to {figdir} and {args.out / 'results.md'}")
     return 0

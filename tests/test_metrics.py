@@ -90,3 +90,35 @@ def test_an_observer_started_off_the_truth_converges_and_the_metric_says_when() 
     explicit = run(scenario=load("paper-2dof-sine", {"duration": 2.0, "observer.initial_error": [1.0, -1.0],
                                                       "observer.discretization": "explicit"})).metrics
     assert explicit["observer_convergence_s"] == 2.0 - sc.dt
+
+
+def test_derivative_tracking_is_zero_on_the_delayed_master_and_scales_with_an_offset() -> None:
+    n, shift = 3000, 40
+    t = np.arange(n) * DT
+    w = 2 * np.pi * 0.5
+    s = {"dq_m": np.cos(w * t)[:, None] * w, "ddq_m": -np.sin(w * t)[:, None] * w * w}
+    s["dq_s"], s["ddq_s"] = M.delayed(s["dq_m"], shift), M.delayed(s["ddq_m"], shift)
+    mask = t >= 1.0
+    on = M.derivative_tracking(s, K_p=np.eye(1), delay_s=shift * DT, dt=DT, mask=mask)
+    assert on == {"velocity_nrmse": 0.0, "acceleration_nrmse": 0.0}
+    # The slave at twice the reference: an error as large as the reference itself.
+    s["dq_s"], s["ddq_s"] = 2 * s["dq_s"], 2 * s["ddq_s"]
+    off = M.derivative_tracking(s, K_p=np.eye(1), delay_s=shift * DT, dt=DT, mask=mask)
+    assert np.isclose(off["velocity_nrmse"], 1.0) and np.isclose(off["acceleration_nrmse"], 1.0)
+
+
+def test_contact_onset_and_velocity_error_peaks_read_the_first_contact() -> None:
+    n, k0 = 1000, 600
+    z = np.zeros((n, 2))
+    f = z.copy()
+    f[k0:, 1] = 1.0
+    ddq_s, ddq_hat = z.copy(), z.copy()
+    ddq_s[k0 + 3, 1], ddq_hat[k0 + 10, 0] = -8.0, 2.0  # the jump, and an estimate 7 samples late, a quarter of it
+    dq_hat = z.copy()
+    dq_hat[100, 0], dq_hat[k0 + 50, 1] = 0.01, -0.3  # free-motion error, then a larger one in contact
+    s = {"t": np.arange(n) * DT, "f_e_true": f, "ddq_s": ddq_s, "ddq_hat": ddq_hat, "dq_hat": dq_hat, "dq_s": z}
+    onset = M.contact_onset(s, DT)
+    assert onset == {"onset_s": k0 * DT, "peak_true": 8.0, "peak_hat": 2.0, "lag_s": 7 * DT}
+    assert M.velocity_error_peaks(s) == {"free": 0.01, "contact": 0.3}
+    s["f_e_true"] = z
+    assert np.isnan(M.contact_onset(s, DT)["peak_true"]) and np.isnan(M.velocity_error_peaks(s)["contact"])

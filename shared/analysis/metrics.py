@@ -167,6 +167,46 @@ def compute(s: dict[str, np.ndarray], *, K_p: np.ndarray, delay_s: float, dt: fl
     }
 
 
+def derivative_tracking(s: dict[str, np.ndarray], *, K_p: np.ndarray, delay_s: float, dt: float,
+                        mask: np.ndarray) -> dict[str, float]:
+    """The slave's true velocity and acceleration against the delayed master's, where ``mask`` holds:
+    ``velocity_nrmse`` is the RMS of ``q̇_s − K_p q̇_m(t − T)`` over the RMS of ``K_p q̇_m(t − T)``,
+    ``acceleration_nrmse`` the same for ``q̈`` (nan where the reference is zero or nothing is masked)."""
+    shift = int(round(delay_s / dt))
+    out = {}
+    for name, slave, master in (("velocity_nrmse", "dq_s", "dq_m"), ("acceleration_nrmse", "ddq_s", "ddq_m")):
+        ref = delayed(s[master], shift) @ np.asarray(K_p).T
+        scale = _rms(ref[mask]) if mask.any() else 0.0
+        out[name] = _rms((s[slave] - ref)[mask]) / scale if scale > 0 else float("nan")
+    return out
+
+
+def contact_onset(s: dict[str, np.ndarray], dt: float, window_s: float = 0.05) -> dict[str, float]:
+    """The slave's true acceleration and the observer's estimate over ``window_s`` from the first
+    contact: each one's peak ``|q̈|`` (worse joint) and the estimate's peak's lag behind the true
+    one's; nan without contact."""
+    contact = np.flatnonzero(np.any(s["f_e_true"] != 0.0, axis=1))
+    if not contact.size:
+        return {"onset_s": float("nan"), "peak_true": float("nan"), "peak_hat": float("nan"),
+                "lag_s": float("nan")}
+    k0 = int(contact[0])
+    span = slice(k0, min(len(s["t"]), k0 + max(1, int(round(window_s / dt)))))
+    true, hat = np.abs(s["ddq_s"][span]), np.abs(s["ddq_hat"][span])
+    k_true, k_hat = np.unravel_index(np.argmax(true), true.shape)[0], np.unravel_index(np.argmax(hat), hat.shape)[0]
+    return {"onset_s": float(s["t"][k0] - s["t"][0]), "peak_true": float(true.max()), "peak_hat": float(hat.max()),
+            "lag_s": float((k_hat - k_true) * dt)}
+
+
+def velocity_error_peaks(s: dict[str, np.ndarray]) -> dict[str, float]:
+    """The largest observer velocity error ``|dq̂ − q̇|`` (any joint) before the first contact (from
+    the run's start: a high-gain observer's peaking shows there) and from it on (nan without contact)."""
+    err = np.abs(s["dq_hat"] - s["dq_s"])
+    contact = np.flatnonzero(np.any(s["f_e_true"] != 0.0, axis=1))
+    k0 = int(contact[0]) if contact.size else len(err)
+    return {"free": float(err[:k0].max()) if k0 > 0 else float("nan"),
+            "contact": float(err[k0:].max()) if k0 < len(err) else float("nan")}
+
+
 # --- comparison metrics (``teleop sweep``, ``teleop reproduce``) ----------------------------------
 #
 # In the line of the teleoperation literature (e.g. Nuño et al.'s and Artigas et al.'s
