@@ -146,7 +146,8 @@ def seed_case(job: tuple[str, str, bool, int]) -> dict[str, float]:
     (NaN if it diverged)."""
     key, ff, quick, seed = job
     case = next(c for c in CASES if c.key == key)
-    sc = scenario_of(case, ff, quick, {"seed": seed})
+    # Both draws: the sensors' and the channel's (``seed``) and the operator's random force (its own seed).
+    sc = scenario_of(case, ff, quick, {"seed": seed, "operator.seed": seed})
     r = run_case(sc)
     if r.error:
         return dict.fromkeys(SEED_METRICS, math.nan)
@@ -155,9 +156,9 @@ def seed_case(job: tuple[str, str, bool, int]) -> dict[str, float]:
 
 
 def run_seeds(quick: bool, seeds: int, jobs: int) -> dict[tuple[str, str], dict[str, seedstats.Interval]]:
-    """Every case and feed-forward over seeds ``0 … seeds − 1`` (the operator's and the sensors' draws,
-    ``shared/seeds.py``), on ``jobs`` processes: per ``(case, feed-forward)`` the interval of each of
-    SEED_METRICS."""
+    """Every case and feed-forward over seeds ``0 … seeds − 1`` (as ``seed``, the sensors' and the channel's
+    draws, ``shared/seeds.py``, and as ``operator.seed``, the operator's random force), on ``jobs``
+    processes: per ``(case, feed-forward)`` the interval of each of SEED_METRICS."""
     items = [((c.key, ff, s), (c.key, ff, quick, s)) for c in CASES for ff in ("exact", "paper") for s in range(seeds)]
     backend = dispatch.InlineBackend() if jobs <= 1 else dispatch.PoolBackend(jobs)
     bar = tqdm(total=len(items), desc="seeds", unit="run", file=sys.stderr)
@@ -547,7 +548,9 @@ def write_results(runs: dict[tuple[str, str], Result], figs: dict[str, dict[str,
     add(f"## Over {n} seeds")
     add("")
     add(f"The runs above are one draw of the operator's force and the sensors' noise. Every comparison below and in "
-        f"the figures' sentences is made over seeds 0 … {n - 1} of each case (`--seeds`): the mean and its 95 % "
+        f"the figures' sentences is made over seeds 0 … {n - 1} of each case (`--seeds`; each seed sets both the "
+        "sensors' draws, `seed`, and the operator's random force, `operator.seed`; a sine or a push has no draw): "
+        "the mean and its 95 % "
         "Student-t interval (`shared/analysis/seedstats.py`); a difference is said only where the two intervals "
         "separate, else *not resolved*. Velocity RMSE: the worse joint.")
     add("")
