@@ -22,8 +22,10 @@ import math
 import os
 import subprocess
 import sys
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -138,16 +140,29 @@ def run_all(quick: bool, log: bool = True) -> dict[tuple[str, str], Result]:
 #: Seeds per case and feed-forward behind every comparison of results.md (``--seeds``).
 SEEDS = 20
 #: What each seeded run reports (case_metrics' names): the comparisons of results.md are made of them.
-SEED_METRICS = ("tracking_nrmse_free", "vel_rmse_obs", "vel_rmse_fd")
+SEED_METRICS = ("tracking_nrmse_free", "vel_rmse_obs", "vel_rmse_fd", "manifold_rms")
+#: What each case runs over the seeds: the two feed-forwards of eq. 9, and (MISMATCH_CASES only) a slave whose
+#: true inertia is off the controller's model by these shares (eq. 24: the nominal ``M̂_s`` in the law).
+MISMATCHES = (0.5, -0.3)
+MISMATCH_CASES = ("1dof-T2", "2dof-random")
+
+
+def variants(case: Case) -> dict[str, tuple[str, dict[str, object]]]:
+    """The seeded variants of ``case``: name -> (feed-forward, further overrides)."""
+    out: dict[str, tuple[str, dict[str, object]]] = {"exact": ("exact", {}), "paper": ("paper", {})}
+    if case.key in MISMATCH_CASES:
+        out |= {f"mass{m:+.0%}": ("exact", {"slave.mass_mismatch": m}) for m in MISMATCHES}
+    return out
 
 
 def seed_case(job: tuple[str, str, bool, int]) -> dict[str, float]:
-    """One seeded run of a case (on a worker): ``(case key, feed-forward, quick, seed)`` -> its SEED_METRICS
+    """One seeded run of a case (on a worker): ``(case key, variant, quick, seed)`` -> its SEED_METRICS
     (NaN if it diverged)."""
-    key, ff, quick, seed = job
+    key, variant, quick, seed = job
     case = next(c for c in CASES if c.key == key)
+    ff, extra = variants(case)[variant]
     # Both draws: the sensors' and the channel's (``seed``) and the operator's random force (its own seed).
-    sc = scenario_of(case, ff, quick, {"seed": seed, "operator.seed": seed})
+    sc = scenario_of(case, ff, quick, {"seed": seed, "operator.seed": seed, **extra})
     r = run_case(sc)
     if r.error:
         return dict.fromkeys(SEED_METRICS, math.nan)
@@ -155,23 +170,30 @@ def seed_case(job: tuple[str, str, bool, int]) -> dict[str, float]:
     return {k: float(m[k]) for k in SEED_METRICS}  # type: ignore[arg-type]
 
 
-def run_seeds(quick: bool, seeds: int, jobs: int) -> dict[tuple[str, str], dict[str, seedstats.Interval]]:
-    """Every case and feed-forward over seeds ``0 … seeds − 1`` (as ``seed``, the sensors' and the channel's
-    draws, ``shared/seeds.py``, and as ``operator.seed``, the operator's random force), on ``jobs``
-    processes: per ``(case, feed-forward)`` the interval of each of SEED_METRICS."""
-    items = [((c.key, ff, s), (c.key, ff, quick, s)) for c in CASES for ff in ("exact", "paper") for s in range(seeds)]
+def _run_cases(fn: Callable[[Any], Any], items: list[tuple[Hashable, Any]], jobs: int,
+               what: str) -> list[dispatch.Outcome]:
+    """``fn`` over ``items`` (``(key, arg)``) on ``jobs`` processes (1: here), with a progress bar."""
     backend = dispatch.InlineBackend() if jobs <= 1 else dispatch.PoolBackend(jobs)
-    bar = tqdm(total=len(items), desc="seeds", unit="run", file=sys.stderr)
+    bar = tqdm(total=len(items), desc=what, unit="run", file=sys.stderr)
 
     def done(out: dispatch.Outcome) -> list:
         bar.update()
         return []
 
     try:
-        outcomes = dispatch.run_all(backend, seed_case, items, CASE_TIMEOUT_S, on_done=done)
+        return dispatch.run_all(backend, fn, items, CASE_TIMEOUT_S, on_done=done)
     finally:
         backend.close()
         bar.close()
+
+
+def run_seeds(quick: bool, seeds: int, jobs: int) -> dict[tuple[str, str], dict[str, seedstats.Interval]]:
+    """Every case and variant over seeds ``0 … seeds − 1`` (as ``seed``, the sensors' and the channel's
+    draws, ``shared/seeds.py``, and as ``operator.seed``, the operator's random force), on ``jobs``
+    processes: per ``(case, variant)`` the interval of each of SEED_METRICS (over the runs that did not
+    diverge: its ``n``)."""
+    items = [((c.key, v, s), (c.key, v, quick, s)) for c in CASES for v in variants(c) for s in range(seeds)]
+    outcomes = _run_cases(seed_case, items, jobs, "seeds")
     values: dict[tuple[str, str], dict[str, list[float]]] = {}
     for out in outcomes:
         key, ff, _ = out.key  # type: ignore[misc]
@@ -179,6 +201,48 @@ def run_seeds(quick: bool, seeds: int, jobs: int) -> dict[tuple[str, str], dict[
         for k in SEED_METRICS:
             values.setdefault((key, ff), {}).setdefault(k, []).append(row[k])
     return {cell: {k: seedstats.interval(v) for k, v in ms.items()} for cell, ms in values.items()}
+
+
+#: The stiffness sweep (Lawrence's Z_t against Z_e at zero frequency): case 1's 1-DOF pair at T = 0 with its
+#: stop moved in to 0.1 rad, pushed by two constant forces; every law, every wall stiffness (N m/rad).
+STIFF_LAWS = ("ismc", "ismc-fd", "pd", "wave", "tdpa")
+STIFFNESSES = (0.5, 5.0, 50.0, 500.0)
+PUSHES = (0.3, 0.5)  # N m: both past the stop in free motion (1 / K̄_m = 1.1 rad per N m)
+#: The operator feels the wall "transparently" when K_t is within this share of κ K_p k_e.
+TRANSPARENT_WITHIN = 0.2
+
+
+def stiffness_scenario(law: str, k_e: float, push: float, quick: bool) -> Scenario:
+    return load("paper-1dof", {"controller": law, "channel.delay": 0.0, "wall.position": 0.1,
+                               "wall.stiffness": k_e, "operator.kind": "step", "operator.amplitude": [push],
+                               "duration": 4.0 if quick else 10.0})
+
+
+def stiffness_case(job: tuple[str, float, bool]) -> dict[str, float]:
+    """The felt stiffness of one law against one wall (on a worker): ``(law, k_e, quick)`` -> metrics.felt_stiffness
+    of its two pushes, NaN where a run diverged."""
+    law, k_e, quick = job
+    runs = [run_case(stiffness_scenario(law, k_e, f, quick)) for f in PUSHES]
+    if any(r.error for r in runs):
+        return {"K_t": math.nan, "dq_m": math.nan, "unsettled": math.nan}
+    return M.felt_stiffness(runs[0].series, runs[1].series, tail_s=1.0 if quick else 2.0)
+
+
+def run_stiffness(quick: bool, jobs: int) -> dict[tuple[str, float], dict[str, float]]:
+    """:func:`stiffness_case` for every law and wall stiffness, on ``jobs`` processes."""
+    items = [((law, k), (law, k, quick)) for law in STIFF_LAWS for k in STIFFNESSES]
+    outs = _run_cases(stiffness_case, items, jobs, "stiffness")
+    nan = {"K_t": math.nan, "dq_m": math.nan, "unsettled": math.nan}
+    return {o.key: (o.value if not o.error else nan) for o in outs}  # type: ignore[misc]
+
+
+def ismc_felt_stiffness(sc: Scenario, k_e: float) -> float:
+    """What eq. 3 and eq. 7 give at rest for the 1-DOF ismc pair of ``sc`` against a wall of stiffness ``k_e``
+    (``inf``: a rigid one): ``K̄_m q_m = f_h − K_f f_e`` and ``K̄_s (q_s − K_p q_m) = −f_e`` with
+    ``f_e = k_e (q_s − q_wall)``, so ``K_t = K̄_m + K_f K_p K̄_s k_e / (K̄_s + k_e)``."""
+    K_m, K_f, K_s, K_p = (float(np.ravel(v)[0]) for v in (sc.master.K_bar, sc.master.K_f, sc.slave.K_bar,
+                                                            sc.slave.K_p))
+    return K_m + K_f * K_p * K_s * (1.0 if math.isinf(k_e) else k_e / (K_s + k_e))
 
 
 # --- figures -------------------------------------------------------------------------------------
@@ -427,7 +491,9 @@ def case_metrics(r: Result) -> dict[str, object]:
         # Sample-to-sample change relative to the signal's RMS: comparable across robots and units.
         "u_s_roughness": _roughness(s["u_s"]), "u_m_roughness": _roughness(s["u_m"]),
         "chattering_rms": max(m["chattering_rms"]), "chattering_share": max(m["chattering_share"]),
-        "master_bounce": _bounce(s),
+        # The observer's velocity error's mean (worse joint), after the settling second: is it centred?
+        "vel_err_mean_obs": float(np.max(np.abs(np.mean((s["dq_hat"] - s["dq_s"])[after], axis=0)))),
+        "master_bounce": _bounce(s), "transparency_nrmse": float(m.get("transparency_nrmse", math.nan)),
         **{f"{k}_free": v for k, v in M.derivative_tracking(s, K_p=matrix(r.scenario.slave.K_p, n, "slave.K_p"),
                                                               delay_s=r.scenario.channel.delay, dt=r.scenario.dt,
                                                               mask=free).items()},
@@ -500,7 +566,8 @@ def provenance() -> str:
 
 
 def write_results(runs: dict[tuple[str, str], Result], figs: dict[str, dict[str, object]], path: Path,
-                  quick: bool, seeds: dict[tuple[str, str], dict[str, seedstats.Interval]]) -> None:
+                  quick: bool, seeds: dict[tuple[str, str], dict[str, seedstats.Interval]],
+                  stiffness: dict[tuple[str, float], dict[str, float]], seed_count: int) -> None:
     cm = {k: case_metrics(r) for k, r in runs.items()}
     ll = llewellyn_facts()
     commit = provenance()
@@ -523,12 +590,16 @@ def write_results(runs: dict[tuple[str, str], Result], figs: dict[str, dict[str,
         "`shared/analysis/metrics.py`); negative means the controllers put energy in. *u_s chatter share*: the "
         f"slave torque's part above its {M.CHATTER_WINDOW_S * 1e3:g} ms moving average, as a share of its RMS "
         "(worse joint; 0 smooth, 1 all switching). *obs conv*: the time after which the observer's velocity error "
-        "stays within 3 encoder counts per sample (`3Δ/Ts`) up to the first contact (`observer_convergence_s`).")
+        "stays within 3 encoder counts per sample (`3Δ/Ts`) up to the first contact (`observer_convergence_s`). "
+        "*f_h vs κ f_e^d NRMSE*: the operator's force at the master port against the slave's measured contact "
+        "force as it reached the master, scaled by `K_f`, while that force comes from a contact "
+        "(`metrics.force_transparency`; 0 would be a hand that meets exactly the scaled wall).")
     add("")
     cols = [("tracking_nrmse", "NRMSE"), ("tracking_nrmse_free", "NRMSE free"), ("tracking_max_error", "max err (rad)"),
             ("vel_rmse_obs", "vel RMSE obs"), ("vel_rmse_fd", "vel RMSE FD"), ("acc_rmse_obs", "acc RMSE obs"),
             ("obs_conv_s", "obs conv (s)"), ("manifold_rms", "I_e RMS"), ("max_torque_slave", "max |u_s|"),
             ("chattering_share", "u_s chatter share"), ("contact_time_s", "contact (s)"),
+            ("transparency_nrmse", "f_h vs κ f_e^d NRMSE"),
             ("energy_min", "min energy (J)")]
     add("| case | eq. 9 | " + " | ".join(c for _, c in cols) + " |")
     add("|---|---|" + "---|" * len(cols))
@@ -544,7 +615,7 @@ def write_results(runs: dict[tuple[str, str], Result], figs: dict[str, dict[str,
     def g(key: str, ff: str, metric: str) -> float:
         return float(cm[(key, ff)].get(metric, math.nan))  # type: ignore[arg-type]
 
-    n = min((iv.n for cell in seeds.values() for iv in cell.values()), default=0)
+    n = seed_count
     add(f"## Over {n} seeds")
     add("")
     add(f"The runs above are one draw of the operator's force and the sensors' noise. Every comparison below and in "
@@ -597,7 +668,7 @@ def write_results(runs: dict[tuple[str, str], Result], figs: dict[str, dict[str,
         add(f"| {case.label} | {_f(a)} | {_f(b)} | {_f(b / a if a else math.nan, 3)} | "
             f"{_f(g(case.key, 'exact', 'manifold_rms'))} | {_f(g(case.key, 'paper', 'manifold_rms'))} |")
     add("")
-    n_seeds = min((iv.n for cell in seeds.values() for iv in cell.values()), default=0)
+    n_seeds = seed_count
 
     def nrmse(c: Case, ff: str) -> seedstats.Interval:
         return seeds[(c.key, ff)]["tracking_nrmse_free"]
@@ -632,6 +703,89 @@ def write_results(runs: dict[tuple[str, str], Result], figs: dict[str, dict[str,
         f"{by_table('1dof')}; with Table 2's `K_i = diag(10, 35)` (case 2) it is {by_table('2dof')}. `K_i` is "
         "not varied here, so these runs do not say whether `K_i` is what makes the difference.")
     add("")
+    add("### A slave heavier or lighter than its model (eq. 24, Prop. 2.3)")
+    add("")
+    add("Prop. 2.3 claims that with the nominal `M̂_s` in the law (eq. 24) the trajectories stay bounded and the "
+        "integral sliding mode `I_e = 0` still arises in finite time. Each case below ran with the slave's true "
+        f"inertia {', '.join(f'{m:+.0%}' for m in MISMATCHES)} off its model, over the same {n_seeds} seeds as the "
+        "nominal runs (eq. 9 exact). *Bounded* is judged by the runs that did not diverge; the sliding mode by "
+        "`I_e`'s RMS (after 1 s, outside holds) against the nominal's, which is not 0 either (the sampled, "
+        "quantised loop's own floor): the claim is taken to hold where the mismatch's is not resolved above the "
+        "nominal's.")
+    add("")
+    add("| case | slave inertia | runs not diverged | NRMSE free | I_e RMS |")
+    add("|---|---|---|---|---|")
+    for c in CASES:
+        if c.key not in MISMATCH_CASES:
+            continue
+        for v in ["exact", *(f"mass{m:+.0%}" for m in MISMATCHES)]:
+            iv = seeds[(c.key, v)]
+            label = "as modelled" if v == "exact" else f"{v[4:]} off"
+            add(f"| {c.label} | {label} | {iv['manifold_rms'].n} of {n_seeds} | {_iv(iv['tracking_nrmse_free'])} | "
+                f"{_iv(iv['manifold_rms'])} |")
+    add("")
+    for c in CASES:
+        if c.key not in MISMATCH_CASES:
+            continue
+        nominal = seeds[(c.key, "exact")]["manifold_rms"]
+        for m in MISMATCHES:
+            iv = seeds[(c.key, f"mass{m:+.0%}")]["manifold_rms"]
+            bounded = iv.n == n_seeds
+            above = iv.resolved and nominal.resolved and iv.lo > nominal.hi
+            verdict = ("matches Prop. 2.3" if bounded and not above else "differs from Prop. 2.3")
+            add(f"- {c.label}, inertia {m:+.0%} off: {verdict}: {iv.n} of {n_seeds} runs bounded; I_e RMS "
+                f"{_iv(iv)} against {_iv(nominal)} as modelled"
+                + ("; resolved above it (the intervals separate)." if above else
+                   "; not resolved above it." if bounded else "."))
+    add("")
+    add("### What the operator feels: the wall's stiffness through each law (Lawrence's `Z_t` against `Z_e`)")
+    add("")
+    sc0 = stiffness_scenario("ismc", STIFFNESSES[0], PUSHES[0], quick)
+    kf = float(np.ravel(sc0.master.K_f)[0])
+    kp = float(np.ravel(sc0.slave.K_p)[0])
+    add(f"Case 1's 1-DOF pair at `T = 0`, its stop moved in to {sc0.wall.position:g} rad, pushed by a constant "
+        f"`f_h` of {PUSHES[0]:g} N m and then, in a second run, {PUSHES[1]:g} N m ({sc0.duration:g} s each): the "
+        "stiffness the operator feels is `K_t = Δf_h / Δq_m` at rest (`metrics.felt_stiffness`, the last "
+        f"{1.0 if quick else 2.0:g} s of each run), the zero-frequency value of Lawrence's transmitted impedance "
+        "`Z_t`. A transparent teleoperator gives the wall's `k_e` scaled by the law's force and position scaling, "
+        f"`κ K_p k_e` (κ = `K_f` = {kf:g} for ismc and ismc-fd, 1 for the others; `K_p` = {kp:g}). Each cell: `K_t` "
+        "(N m/rad) and `K_t / (κ K_p k_e)`; *transparent* means that ratio is within "
+        f"{TRANSPARENT_WITHIN:.0%} of 1; *not at rest* that the master still moved by more than a tenth of "
+        "`Δq_m` over the tail.")
+    add("")
+    add("| law | " + " | ".join(f"k_e = {k:g}" for k in STIFFNESSES) + " |")
+    add("|---|" + "---|" * len(STIFFNESSES))
+
+    def kappa_of(law: str) -> float:
+        return kf if law in ("ismc", "ismc-fd") else 1.0
+
+    def cell(law: str, k: float) -> str:
+        v = stiffness[(law, k)]
+        if not math.isfinite(v["K_t"]):
+            return "diverged"
+        ratio = v["K_t"] / (kappa_of(law) * kp * k)
+        rest = "" if v["unsettled"] <= 0.1 else ", not at rest"
+        return f"{_f(v['K_t'], 3)} ({_f(ratio, 3)}{rest})"
+
+    for law in STIFF_LAWS:
+        add(f"| {law} | " + " | ".join(cell(law, k) for k in STIFFNESSES) + " |")
+    model = [ismc_felt_stiffness(sc0, k) for k in STIFFNESSES]
+    add("| ismc, eq. 3 + eq. 7 at rest | " + " | ".join(_f(m, 3) for m in model) + " |")
+    add("")
+    for law in STIFF_LAWS:
+        ok = [k for k in STIFFNESSES if math.isfinite(stiffness[(law, k)]["K_t"])
+              and stiffness[(law, k)]["unsettled"] <= 0.1
+              and abs(stiffness[(law, k)]["K_t"] / (kappa_of(law) * kp * k) - 1) <= TRANSPARENT_WITHIN]
+        add(f"- {law}: transparent at k_e = {', '.join(f'{k:g}' for k in ok)} N m/rad." if ok else
+            f"- {law}: transparent at none of k_e = {', '.join(f'{k:g}' for k in STIFFNESSES)} N m/rad.")
+    gaps = [abs(stiffness[("ismc", k)]["K_t"] / m - 1) for k, m in zip(STIFFNESSES, model, strict=True)
+            if math.isfinite(stiffness[("ismc", k)]["K_t"])]
+    if gaps:
+        add(f"- ismc against its statics (eq. 3 and eq. 7 at rest): the simulated `K_t` is within {max(gaps):.1%} "
+            "of `K̄_m + K_f K_p K̄_s k_e / (K̄_s + k_e)` at every stiffness that ran. However stiff the wall, that "
+            f"value stays below `K̄_m + K_f K_p K̄_s` = {ismc_felt_stiffness(sc0, math.inf):.3g} N m/rad, of which "
+            f"{float(np.ravel(sc0.master.K_bar)[0]):g} is the master impedance's own `K̄_m`, felt in free motion too.")
+    add("")
     add("### Llewellyn's criterion (eq. 39) does not hold at the paper's own delay")
     add("")
     t1, t2 = ll["table1"], ll["table2"]
@@ -655,6 +809,9 @@ def write_results(runs: dict[tuple[str, str], Result], figs: dict[str, dict[str,
     k_f, K_m, K_s = (float(v) for v in (sc1.master.K_f, sc1.master.K_bar, sc1.slave.K_bar))  # type: ignore[arg-type]
     k_w = sc1.wall.stiffness
     series_k = K_s * k_w / (K_s + k_w)  # the slave's impedance spring in series with the stop
+    # C̄² > 4 M̄ K̄ for both impedances: no resonance of either (computed, not assumed).
+    overdamped = all(float(c) ** 2 > 4 * float(mm) * float(k) for c, mm, k in (
+        (sc1.master.C_bar, sc1.master.M_bar, sc1.master.K_bar), (sc1.slave.C_bar, sc1.slave.M_bar, sc1.slave.K_bar)))
     grows = m2.get("error_last_quarter", math.nan) > 1.5 * m2.get("error_first_half", math.nan)  # type: ignore[operator]
     add("What the closed loop actually does at `T = 2 s` (case 1): "
         + ("the error grows: " if grows else "it stays bounded and tracks the delayed master: ")
@@ -667,11 +824,14 @@ def write_results(runs: dict[tuple[str, str], Result], figs: dict[str, dict[str,
         "force reaches the master `T` later, moves it, and the master moves the slave `T` later again. At low "
         f"frequency its gain is `k_f k / K̄_m` with `k` the slave's impedance spring in series with the stop, "
         f"`K̄_s k_wall / (K̄_s + k_wall)` = {series_k:.2f} N m/rad: {k_f:g} × {series_k:.2f} / {K_m:g} = "
-        f"{k_f * series_k / K_m:.2f}, and at most `k_f K̄_s / K̄_m` = {k_f * K_s / K_m:.2f} for any stop. Both "
-        "impedances are overdamped (`C̄² > 4 M̄ K̄`), so no resonance lifts it at higher frequency; the reading "
-        "here (a small-gain argument, ours, not the paper's) is that this loop is stable for every `T`, which is "
-        "what the run shows. The sweep (`teleop sweep`) runs the loop over delays for every controller, with "
-        "`T_max` marked.")
+        f"{k_f * series_k / K_m:.2f}, and at most `k_f K̄_s / K̄_m` = {k_f * K_s / K_m:.2f} for any stop. "
+        + ("Both impedances are overdamped (`C̄² > 4 M̄ K̄`, computed from the scenario), so no resonance lifts "
+           "that gain at higher frequency; a small-gain argument (ours, not the paper's) then makes this loop "
+           "stable for every `T` while the gain stays below 1, " if overdamped else
+           "Not both impedances are overdamped (`C̄² > 4 M̄ K̄` fails for one), so a resonance can lift that gain "
+           "at higher frequency and no small-gain argument is made here, ")
+        + ("and the run agrees (its error does not grow). " if not grows else "and the run's error grows. ")
+        + "The sweep (`teleop sweep`) runs the loop over delays for every controller, with `T_max` marked.")
     add("")
     add("### Table 2 and other values that had to be read or assumed")
     add("")
@@ -796,28 +956,43 @@ def _figure_sentences(cm: dict, g, seeds: dict) -> dict[str, str]:  # noqa: ANN0
         return (f"{verdict} (its largest error before the first contact is {_f(free)} rad/s against the band of 3 "
                 f"encoder counts per sample, {_f(band)} rad/s; no peaking means within the band{after})")
 
+    def follows(key: str) -> tuple[str, str]:
+        ok = g(key, "exact", "tracking_nrmse_free") <= LIES_ON_NRMSE
+        return ("matches", "follows") if ok else ("differs", "does not follow")
+
+    def in_contact(key: str) -> str:
+        free, both = g(key, "exact", "tracking_nrmse_free"), g(key, "exact", "tracking_nrmse")
+        return ("As the paper remarks, the delay costs most in contact: the error with contact counted is the larger "
+                "(the master keeps moving for `2T` before the stop's force reaches it)." if both > free else
+                "Unlike the paper's remark, the error with contact counted is not the larger.")
+
+    def centred(key: str) -> str:
+        mean, rms = g(key, "exact", "vel_err_mean_obs"), g(key, "exact", "vel_rmse_obs")
+        verdict = "matches" if abs(mean) <= 0.1 * rms else "differs"
+        return (f"{verdict}: the velocity error is centred at zero (its mean {_f(mean)} rad/s against its RMS "
+                f"{_f(rms)}; centred means |mean| ≤ 0.1 RMS)")
+
     r1, r2 = g(c1d, "exact", "u_s_roughness"), g(c2, "exact", "u_s_roughness")
     smoother = ("matches: case 2's slave control is smoother than case 1's, as the paper says" if r2 < r1 else
                 "differs: the paper finds case 2's slave control smoother than case 1's; here it is not")
     return {
         "fig03.png": f"{lies_on(c1)}; the loop stays stable {contact(c1)}; {obs_vs_fd(c1)}.",
-        "fig04.png": (f"matches: with `T = 2 s` the slave reproduces the master's motion 2 s later (NRMSE "
-                      f"{_f(g(c1d, 'exact', 'tracking_nrmse_free'))} out of contact, "
+        "fig04.png": (f"{follows(c1d)[0]}: with `T = 2 s` the slave {follows(c1d)[1]} the master's motion 2 s later "
+                      f"(NRMSE {_f(g(c1d, 'exact', 'tracking_nrmse_free'))} out of contact, "
                       f"{_f(g(c1d, 'exact', 'tracking_nrmse'))} with contact counted, where the stop holds the "
-                      f"slave back on purpose) and stays stable {contact(c1d)}. The paper's remark that a large "
-                      f"delay hurts most in contact: the master keeps moving for `2T` = 4 s before the stop's "
-                      f"force reaches it."),
+                      f"slave back on purpose; following means ≤ {LIES_ON_NRMSE:g} out of contact) and stays "
+                      f"stable {contact(c1d)}. {in_contact(c1d)}"),
         "fig05.png": (f"{chatter(c1d)}; max `|u_s|` {_f(g(c1d, 'exact', 'max_torque_slave'))} N m, max `|u_m|` "
                       f"{_f(g(c1d, 'exact', 'max_torque_master'))} N m. The paper's signals also carry the "
                       f"rig's measurement noise; here the master's state is exact."),
-        "fig06.png": (f"matches: the estimation errors are small and centred at zero once the observer's gates "
-                      f"are open ({_f(g(c1d, 'exact', 'obs_gates_s'), 3)} s): velocity "
+        "fig06.png": (f"{centred(c1d)}; once the observer's gates are open "
+                      f"({_f(g(c1d, 'exact', 'obs_gates_s'), 3)} s) the errors are: velocity "
                       f"{_f(g(c1d, 'exact', 'vel_rmse_obs'))} rad/s, acceleration "
                       f"{_f(g(c1d, 'exact', 'acc_rmse_obs'))} rad/s² RMS."),
-        "fig08.png": (f"matches: at `T = 2 s` the slave follows the master's joints 2 s late, the contact force "
-                      f"rises when the slave reaches the wall and reaches the master 2 s later "
-                      f"({_f(g(c2, 'exact', 'contact_time_s'), 3)} s of contact; NRMSE out of contact "
-                      f"{_f(g(c2, 'exact', 'tracking_nrmse_free'))}). Differs: the paper's contact is at "
+        "fig08.png": (f"{follows(c2)[0]}: at `T = 2 s` the slave {follows(c2)[1]} the master's joints 2 s late "
+                      f"(NRMSE out of contact {_f(g(c2, 'exact', 'tracking_nrmse_free'))}; following means ≤ "
+                      f"{LIES_ON_NRMSE:g}), and the contact force, {_f(g(c2, 'exact', 'contact_time_s'), 3)} s of "
+                      f"it, reaches the master through the channel's 2 s. Differs: the paper's contact is at "
                       f"149–154 s of a long manual run; here the first contact is at "
                       f"{_f(g(c2, 'exact', 'onset_onset_s'), 3)} s of a {_f(g(c2, 'exact', 'duration_s'), 3)} s run. "
                       f"'Estimated (black)' is drawn "
@@ -834,14 +1009,17 @@ def _figure_sentences(cm: dict, g, seeds: dict) -> dict[str, str]:  # noqa: ANN0
                       f"master's noise-free signals; in simulation both masters' states are exact, so that cause "
                       f"is absent here, and what makes the difference here is not measured."),
         "fig12.png": (f"{peaking(c2)}; {obs_vs_fd(c2)}. "
-                      f"Differs: the paper also plots a position error; the observer's position error is at the "
-                      f"encoder's resolution (48 µrad) and is not drawn."),
-        "fig13.png": (f"matches: with a sinusoidal `f_h` and `T = 250 ms` the slave traces the master's motion "
-                      f"(NRMSE {_f(g('2dof-sine', 'exact', 'tracking_nrmse'))}); {obs_vs_fd('2dof-sine')}. The "
+                      f"Differs: the paper also plots a position error; it is not drawn here."),
+        "fig13.png": (f"{follows('2dof-sine')[0]}: with a sinusoidal `f_h` and `T = 250 ms` the slave "
+                      f"{follows('2dof-sine')[1]} the master's motion (NRMSE "
+                      f"{_f(g('2dof-sine', 'exact', 'tracking_nrmse_free'))}; following means ≤ {LIES_ON_NRMSE:g}); "
+                      f"{obs_vs_fd('2dof-sine')}. The "
                       f"caption's 'position and velocity estimation error' is drawn as the master/slave positions, "
                       f"the velocities with their estimate, and the velocity estimation error."),
-        "fig14.png": (f"matches: with a random `f_h` and `T = 500 ms` the slave follows (NRMSE "
-                      f"{_f(g('2dof-random', 'exact', 'tracking_nrmse'))}); {obs_vs_fd('2dof-random')}."),
+        "fig14.png": (f"{follows('2dof-random')[0]}: with a random `f_h` and `T = 500 ms` the slave "
+                      f"{follows('2dof-random')[1]} the master (NRMSE "
+                      f"{_f(g('2dof-random', 'exact', 'tracking_nrmse_free'))}; following means ≤ {LIES_ON_NRMSE:g}); "
+                      f"{obs_vs_fd('2dof-random')}."),
     }
 
 
@@ -857,6 +1035,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("docs"),
                     help="folder for results.md; figures go to OUT/figures (default: %(default)s)")
     args = ap.parse_args(argv)
+    seed_count = args.seeds if args.seeds is not None else (2 if args.quick else SEEDS)
+    if seed_count < 1:  # before anything runs or is written
+        ap.error(f"--seeds {seed_count}: must be at least 1 (2 or more for an interval)")
+    if args.jobs < 1:
+        ap.error(f"--jobs {args.jobs}: must be at least 1")
     figdir = args.out / "figures"
     figdir.mkdir(parents=True, exist_ok=True)
     runs = run_all(args.quick)
@@ -867,7 +1050,8 @@ def main(argv: list[str] | None = None) -> int:
     figs = draw_paper_figures(runs, figdir)
     extra = {"feedforward.png": draw_feedforward(runs, figdir), "llewellyn.png": draw_llewellyn(figdir)}
     (figdir / "figures.json").write_text(json.dumps({**figs, **extra}, indent=2) + "\n")
-    seeds = run_seeds(args.quick, args.seeds if args.seeds is not None else (2 if args.quick else SEEDS), args.jobs)
-    write_results(runs, figs, args.out / "results.md", args.quick, seeds)
+    seeds = run_seeds(args.quick, seed_count, args.jobs)
+    stiffness = run_stiffness(args.quick, args.jobs)
+    write_results(runs, figs, args.out / "results.md", args.quick, seeds, stiffness, seed_count)
     print(f"wrote {len(figs) + len(extra)} figures to {figdir} and {args.out / 'results.md'}")
     return 0

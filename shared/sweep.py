@@ -127,8 +127,8 @@ def run_case(scenario: Scenario, reference: dict[str, np.ndarray] | None = None)
 AXES = ["scenario", "controller", "delay_s", "jitter_s", "loss", "mass_mismatch", "seed"]
 CELL = [a for a in AXES if a != "seed"]
 METRICS = ["ref_nrmse", "ref_rmse", "ref_max_error", "tracking_nrmse", "tracking_nrmse_free", "tracking_rmse",
-           "tracking_max_error", "force_rmse", "force_nrmse", "drift", "energy_final", "energy_min",
-           "max_torque_slave", "slave_velocity_max"]
+           "tracking_max_error", "force_rmse", "force_nrmse", "transparency_nrmse", "drift", "energy_final",
+           "energy_min", "max_torque_slave", "slave_velocity_max"]
 # status: ok, diverged (the run stopped on a non-finite value: error says where) or failed (the
 # case raised, lost its worker or passed its deadline, twice: error says why).
 COLUMNS = [*AXES, "status", "stable", *METRICS, "error"]
@@ -513,7 +513,10 @@ def ranking(rows: list[dict[str, object]], delay: float, key: str = "ref_nrmse")
 
 # --- the command ---------------------------------------------------------------------------------
 
-REPORT_METRICS = ["ref_nrmse", "force_rmse", "energy_min"]  # what report.md compares between controllers
+# What report.md compares between controllers. transparency_nrmse (the operator's force against the
+# scaled contact force, metrics.force_transparency), not force_rmse: ismc's reflected force is -K_f f_e^d
+# by definition, so its force_rmse is 0 whatever the operator feels.
+REPORT_METRICS = ["ref_nrmse", "transparency_nrmse", "energy_min"]
 
 
 def parse_seeds(tokens: Sequence[str]) -> list[int]:

@@ -165,3 +165,21 @@ def test_reproduce_results_name_what_the_paper_gets_wrong(quick_reproduction: Pa
         assert needle in text, needle
     for fig in (3, 4, 5, 6, 8, 9, 10, 11, 12, 13, 14):
         assert f"**Fig. {fig}**" in text
+
+
+def test_reproduce_makes_every_comparison_over_seeds_and_measures_what_the_operator_feels(
+        quick_reproduction: Path) -> None:
+    text = (quick_reproduction / "results.md").read_text()
+    # --quick: 2 seeds per case and variant; every case's two comparisons are stated with their intervals.
+    assert "## Over 2 seeds" in text
+    rows = [line for line in text.splitlines() if line.startswith("- case ") and "NRMSE free:" in line]
+    assert len(rows) == len(reproduce.CASES)
+    assert all("Velocity RMSE:" in r and ("not resolved" in r or "the intervals separate" in r) for r in rows)
+    # The mass mismatch: a verdict on Prop. 2.3 per case and share, from the bounded runs and I_e's interval.
+    verdicts = [line for line in text.splitlines() if "Prop. 2.3:" in line]
+    assert len(verdicts) == len(reproduce.MISMATCH_CASES) * len(reproduce.MISMATCHES)
+    # The stiffness sweep: a K_t for every law and wall, and ismc's against its statics.
+    table = [line for line in text.splitlines() if line.startswith(tuple(f"| {law} |" for law in reproduce.STIFF_LAWS))]
+    assert len(table) == len(reproduce.STIFF_LAWS)
+    assert all(line.count("|") == len(reproduce.STIFFNESSES) + 2 for line in table)
+    assert "ismc against its statics (eq. 3 and eq. 7 at rest): the simulated `K_t` is within" in text

@@ -122,3 +122,28 @@ def test_contact_onset_and_velocity_error_peaks_read_the_first_contact() -> None
     assert M.velocity_error_peaks(s) == {"free": 0.01, "contact": 0.3}
     s["f_e_true"] = z
     assert np.isnan(M.contact_onset(s, DT)["peak_true"]) and np.isnan(M.velocity_error_peaks(s)["contact"])
+
+
+def test_force_transparency_is_zero_for_a_hand_that_meets_the_scaled_wall_and_one_for_no_hand() -> None:
+    n, shift = 2000, 100
+    t = np.arange(n) * DT
+    f_true = np.where((t > 0.5) & (t < 1.2), 2.0, 0.0)[:, None]
+    echo = M.delayed(f_true, shift)  # what reached the master, T = 0.1 s later
+    kappa = np.array([[0.1]])
+    s = {"t": t, "f_e_true": f_true, "f_e_echo": echo, "f_h": echo * 0.1}
+    assert M.force_transparency(s, kappa, delay_s=shift * DT, dt=DT) == {"transparency_rmse": 0.0,
+                                                                         "transparency_nrmse": 0.0}
+    s["f_h"] = np.zeros_like(echo)
+    assert np.isclose(M.force_transparency(s, kappa, delay_s=shift * DT, dt=DT)["transparency_nrmse"], 1.0)
+    s["f_e_true"] = np.zeros_like(echo)
+    assert np.isnan(M.force_transparency(s, kappa, delay_s=shift * DT, dt=DT)["transparency_nrmse"])
+
+
+def test_the_stiffness_the_ismc_operator_feels_is_what_eq3_and_eq7_give_at_rest() -> None:
+    from teleop_lab.shared import reproduce
+
+    for k_e in (0.5, 50.0):
+        felt = reproduce.stiffness_case(("ismc", k_e, True))
+        model = reproduce.ismc_felt_stiffness(reproduce.stiffness_scenario("ismc", k_e, 0.3, True), k_e)
+        assert felt["unsettled"] <= 0.1, felt
+        assert abs(felt["K_t"] / model - 1) < 0.02, (k_e, felt, model)

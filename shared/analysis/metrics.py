@@ -261,6 +261,43 @@ def force_error(s: dict[str, np.ndarray], kappa: np.ndarray, settle_s: float = 1
     return {"force_rmse": _rms(err), "force_nrmse": _rms(err) / scale if scale > 1e-9 else float("nan")}
 
 
+def force_transparency(s: dict[str, np.ndarray], kappa: np.ndarray, *, delay_s: float, dt: float
+                       ) -> dict[str, float]:
+    """The operator's force at the master port against the environment's, in contact only: the same
+    measure for every law (Lawrence's force tracking).
+
+    ``f_h`` is the force the operator applies at the master's end effector: with a force-source
+    operator, what the hand has to push with is what it feels. ``f_e^d`` (``f_e_echo``) is the force
+    the slave measured, as it reached the master; ``κ`` the force scaling the law intends (``K_f``
+    for ismc, ``I`` else). Judged where what reaches the master comes from a contact (the true
+    contact ``T`` earlier): ``transparency_rmse`` is the RMS of ``f_h − κ f_e^d`` there,
+    ``transparency_nrmse`` that over the RMS of ``κ f_e^d`` there (0: the hand meets exactly the
+    scaled environment; both nan without contact).
+    """
+    touching = delayed(np.any(s["f_e_true"] != 0.0, axis=1), int(round(delay_s / dt)))
+    if not touching.any():
+        return {"transparency_rmse": float("nan"), "transparency_nrmse": float("nan")}
+    want = s["f_e_echo"][touching] @ np.asarray(kappa).T
+    err = _rms(s["f_h"][touching] - want)
+    scale = _rms(want)
+    return {"transparency_rmse": err, "transparency_nrmse": err / scale if scale > 1e-9 else float("nan")}
+
+
+def felt_stiffness(s1: dict[str, np.ndarray], s2: dict[str, np.ndarray], tail_s: float = 2.0) -> dict[str, float]:
+    """The stiffness the operator feels, ``K_t = Δf_h / Δq_m`` (Lawrence's ``Z_t`` at zero frequency),
+    from two runs that push with two constant forces: each one's mean ``f_h`` and master position
+    over its last ``tail_s`` (one joint), and how far the master still moves there (its largest
+    standard deviation over the step between the two, ``unsettled``: above 0.1 it had not come to rest)."""
+    def rest(s: dict[str, np.ndarray]) -> tuple[float, float, float]:
+        tail = s["t"] >= s["t"][-1] - tail_s
+        return float(np.mean(s["f_h"][tail, 0])), float(np.mean(s["q_m"][tail, 0])), float(np.std(s["q_m"][tail, 0]))
+
+    (f1, x1, sd1), (f2, x2, sd2) = rest(s1), rest(s2)
+    dx = x2 - x1
+    return {"K_t": (f2 - f1) / dx if dx != 0 else float("inf"), "dq_m": dx,
+            "unsettled": max(sd1, sd2) / abs(dx) if dx != 0 else float("inf")}
+
+
 def position_drift(s: dict[str, np.ndarray], *, K_p: np.ndarray, delay_s: float, dt: float,
                    tail: float = 0.25) -> float:
     """Steady offset between the slave and the delayed master: ``max_j |mean(q_s − K_p q_m(t − T))|``
@@ -279,6 +316,7 @@ def compare(s: dict[str, np.ndarray], s0: dict[str, np.ndarray] | None, *, K_p: 
     err = s["q_s"] - delayed(s["q_m"], int(round(delay_s / dt))) @ np.asarray(K_p).T
     E = channel_energy(s, dt)
     out = {"tracking_rmse": _rms(err[after]), **force_error(s, kappa, settle_s),
+           **force_transparency(s, kappa, delay_s=delay_s, dt=dt),
            "drift": position_drift(s, K_p=K_p, delay_s=delay_s, dt=dt),
            "energy_final": float(E[-1]), "energy_min": float(np.min(E)),
            "slave_velocity_max": float(np.max(np.abs(s["dq_s"])))}
