@@ -731,12 +731,14 @@ def write_results(runs: dict[tuple[str, str], Result], figs: dict[str, dict[str,
         for m in MISMATCHES:
             iv = seeds[(c.key, f"mass{m:+.0%}")]["manifold_rms"]
             bounded = iv.n == n_seeds
-            above = iv.resolved and nominal.resolved and iv.lo > nominal.hi
+            apart = iv.resolved and nominal.resolved
+            above, below = apart and iv.lo > nominal.hi, apart and iv.hi < nominal.lo
             verdict = ("matches Prop. 2.3" if bounded and not above else "differs from Prop. 2.3")
             add(f"- {c.label}, inertia {m:+.0%} off: {verdict}: {iv.n} of {n_seeds} runs bounded; I_e RMS "
-                f"{_iv(iv)} against {_iv(nominal)} as modelled"
-                + ("; resolved above it (the intervals separate)." if above else
-                   "; not resolved above it." if bounded else "."))
+                f"{_iv(iv)} against {_iv(nominal)} as modelled: "
+                + ("resolved above it (the intervals separate)." if above else
+                   "resolved below it (the intervals separate)." if below else
+                   "not resolved from it (the intervals overlap)."))
     add("")
     add("### What the operator feels: the wall's stiffness through each law (Lawrence's `Z_t` against `Z_e`)")
     add("")
