@@ -47,7 +47,7 @@ from teleop_lab.shared.analysis.figures import (  # noqa: E402
     shade,
 )
 from teleop_lab.shared.analysis.metrics import channel_energy, delayed  # noqa: E402
-from teleop_lab.shared.factory import matrix  # noqa: E402
+from teleop_lab.shared.factory import force_scale, matrix  # noqa: E402
 from teleop_lab.shared.results import Result  # noqa: E402
 from teleop_lab.shared.scenario import Scenario, load  # noqa: E402
 from teleop_lab.shared.sweep import CASE_TIMEOUT_S, run_case  # noqa: E402
@@ -210,6 +210,8 @@ STIFFNESSES = (0.5, 5.0, 50.0, 500.0)
 PUSHES = (0.3, 0.5)  # N m: both past the stop in free motion (1 / K̄_m = 1.1 rad per N m)
 #: The operator feels the wall "transparently" when K_t is within this share of κ K_p k_e.
 TRANSPARENT_WITHIN = 0.2
+#: A push's master is at rest when it moves (std over the tail) by at most this share of Δq_m.
+AT_REST = 0.1
 
 
 def stiffness_scenario(law: str, k_e: float, push: float, quick: bool) -> Scenario:
@@ -475,7 +477,7 @@ def case_metrics(r: Result) -> dict[str, object]:
     e = s["q_s"] - delayed(s["q_m"], shift)
     n = s["q_m"].shape[1] if s["q_m"].ndim == 2 else 1
     after = s["t"] >= s["t"][0] + 1.0  # the settling time of metrics.compute
-    free = after & ~np.any(s["f_e_true"] != 0.0, axis=1)
+    free = after & ~M.in_contact(s)
     return {
         "tracking_nrmse": m["tracking_nrmse"], "tracking_nrmse_free": m["tracking_nrmse_free"],
         "tracking_max_error": m["tracking_max_error"], "tracking_rmse": m["tracking_rmse"],
@@ -752,22 +754,24 @@ def write_results(runs: dict[tuple[str, str], Result], figs: dict[str, dict[str,
         "`Z_t`. A transparent teleoperator gives the wall's `k_e` scaled by the law's force and position scaling, "
         f"`κ K_p k_e` (κ = `K_f` = {kf:g} for ismc and ismc-fd, 1 for the others; `K_p` = {kp:g}). Each cell: `K_t` "
         "(N m/rad) and `K_t / (κ K_p k_e)`; *transparent* means that ratio is within "
-        f"{TRANSPARENT_WITHIN:.0%} of 1; *not at rest* that the master still moved by more than a tenth of "
+        f"{TRANSPARENT_WITHIN:.0%} of 1; *not at rest* that the master still moved by more than a tenth of "  # AT_REST
         "`Δq_m` over the tail.")
     add("")
     add("| law | " + " | ".join(f"k_e = {k:g}" for k in STIFFNESSES) + " |")
     add("|---|" + "---|" * len(STIFFNESSES))
 
-    def kappa_of(law: str) -> float:
-        return kf if law in ("ismc", "ismc-fd") else 1.0
+    def ratio(law: str, k: float) -> float:  # K_t / (κ K_p k_e), κ as the law reflects force
+        kappa = float(force_scale(stiffness_scenario(law, k, PUSHES[0], quick), 1)[0, 0])
+        return stiffness[(law, k)]["K_t"] / (kappa * kp * k)
+
+    def at_rest(law: str, k: float) -> bool:
+        return stiffness[(law, k)]["unsettled"] <= AT_REST
 
     def cell(law: str, k: float) -> str:
         v = stiffness[(law, k)]
         if not math.isfinite(v["K_t"]):
             return "diverged"
-        ratio = v["K_t"] / (kappa_of(law) * kp * k)
-        rest = "" if v["unsettled"] <= 0.1 else ", not at rest"
-        return f"{_f(v['K_t'], 3)} ({_f(ratio, 3)}{rest})"
+        return f"{_f(v['K_t'], 3)} ({_f(ratio(law, k), 3)}{'' if at_rest(law, k) else ', not at rest'})"
 
     for law in STIFF_LAWS:
         add(f"| {law} | " + " | ".join(cell(law, k) for k in STIFFNESSES) + " |")
@@ -775,9 +779,8 @@ def write_results(runs: dict[tuple[str, str], Result], figs: dict[str, dict[str,
     add("| ismc, eq. 3 + eq. 7 at rest | " + " | ".join(_f(m, 3) for m in model) + " |")
     add("")
     for law in STIFF_LAWS:
-        ok = [k for k in STIFFNESSES if math.isfinite(stiffness[(law, k)]["K_t"])
-              and stiffness[(law, k)]["unsettled"] <= 0.1
-              and abs(stiffness[(law, k)]["K_t"] / (kappa_of(law) * kp * k) - 1) <= TRANSPARENT_WITHIN]
+        ok = [k for k in STIFFNESSES if math.isfinite(stiffness[(law, k)]["K_t"]) and at_rest(law, k)
+              and abs(ratio(law, k) - 1) <= TRANSPARENT_WITHIN]
         add(f"- {law}: transparent at k_e = {', '.join(f'{k:g}' for k in ok)} N m/rad." if ok else
             f"- {law}: transparent at none of k_e = {', '.join(f'{k:g}' for k in STIFFNESSES)} N m/rad.")
     gaps = [abs(stiffness[("ismc", k)]["K_t"] / m - 1) for k, m in zip(STIFFNESSES, model, strict=True)

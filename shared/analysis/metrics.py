@@ -44,6 +44,17 @@ def _rms(a: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.square(a)))) if a.size else float("nan")
 
 
+def in_contact(s: dict[str, np.ndarray]) -> np.ndarray:
+    """Per sample: whether the slave touches the environment (its true contact force is not 0)."""
+    return np.any(s["f_e_true"] != 0.0, axis=1)
+
+
+def first_contact(s: dict[str, np.ndarray]) -> int:
+    """The index of the first sample in contact, or the series' length without contact."""
+    touching = np.flatnonzero(in_contact(s))
+    return int(touching[0]) if touching.size else len(s["f_e_true"])
+
+
 def delayed(series: np.ndarray, shift: int) -> np.ndarray:
     """``series(t − shift·Ts)``, holding the first sample before the start."""
     if shift <= 0:
@@ -130,7 +141,8 @@ def compute(s: dict[str, np.ndarray], *, K_p: np.ndarray, delay_s: float, dt: fl
     err = s["q_s"] - ref
     after = t >= t[0] + settle_s
     scale = _rms(ref[after])
-    free = after & ~np.any(s["f_e_true"] != 0.0, axis=1)
+    touching = in_contact(s)
+    free = after & ~touching
     t_conv = convergence_time(t, s["observer_converged"])
     conv = t >= t_conv
     vel_err_obs = s["dq_hat"][conv] - s["dq_s"][conv]
@@ -145,9 +157,7 @@ def compute(s: dict[str, np.ndarray], *, K_p: np.ndarray, delay_s: float, dt: fl
     chatter_rms, chatter_share = chattering(s["u_s"], after, dt)
     converged_s = float("nan")
     if velocity_band is not None:
-        contact = np.flatnonzero(np.any(s["f_e_true"] != 0.0, axis=1))
-        until = int(contact[0]) if contact.size else len(t)
-        converged_s = band_entry(t, s["dq_hat"] - s["dq_s"], velocity_band, until) - float(t[0])
+        converged_s = band_entry(t, s["dq_hat"] - s["dq_s"], velocity_band, first_contact(s)) - float(t[0])
     return {
         "tracking_nrmse": _rms(err[after]) / scale if scale > 0 else float("nan"),
         "tracking_nrmse_received": nrmse_received,
@@ -159,7 +169,7 @@ def compute(s: dict[str, np.ndarray], *, K_p: np.ndarray, delay_s: float, dt: fl
         "observer_gates_s": t_conv - float(t[0]),
         "observer_convergence_s": converged_s,
         "manifold_rms": _rms(s["I_e"][active]),
-        "contact_time_s": float(np.count_nonzero(np.any(s["f_e_true"] != 0.0, axis=1)) * dt),
+        "contact_time_s": float(np.count_nonzero(touching) * dt),
         "hold_time_s": float(np.count_nonzero(s["hold"]) * dt),
         "max_torque_slave": float(np.max(np.abs(s["u_s"]))),
         "chattering_rms": chatter_rms,
@@ -185,11 +195,10 @@ def contact_onset(s: dict[str, np.ndarray], dt: float, window_s: float = 0.05) -
     """The slave's true acceleration and the observer's estimate over ``window_s`` from the first
     contact: each one's peak ``|q̈|`` (worse joint) and the estimate's peak's lag behind the true
     one's; nan without contact."""
-    contact = np.flatnonzero(np.any(s["f_e_true"] != 0.0, axis=1))
-    if not contact.size:
+    k0 = first_contact(s)
+    if k0 == len(s["t"]):
         return {"onset_s": float("nan"), "peak_true": float("nan"), "peak_hat": float("nan"),
                 "lag_s": float("nan")}
-    k0 = int(contact[0])
     span = slice(k0, min(len(s["t"]), k0 + max(1, int(round(window_s / dt)))))
     true, hat = np.abs(s["ddq_s"][span]), np.abs(s["ddq_hat"][span])
     k_true, k_hat = np.unravel_index(np.argmax(true), true.shape)[0], np.unravel_index(np.argmax(hat), hat.shape)[0]
@@ -201,8 +210,7 @@ def velocity_error_peaks(s: dict[str, np.ndarray]) -> dict[str, float]:
     """The largest observer velocity error ``|dq̂ − q̇|`` (any joint) before the first contact (from
     the run's start: a high-gain observer's peaking shows there) and from it on (nan without contact)."""
     err = np.abs(s["dq_hat"] - s["dq_s"])
-    contact = np.flatnonzero(np.any(s["f_e_true"] != 0.0, axis=1))
-    k0 = int(contact[0]) if contact.size else len(err)
+    k0 = first_contact(s)
     return {"free": float(err[:k0].max()) if k0 > 0 else float("nan"),
             "contact": float(err[k0:].max()) if k0 < len(err) else float("nan")}
 
@@ -274,7 +282,7 @@ def force_transparency(s: dict[str, np.ndarray], kappa: np.ndarray, *, delay_s: 
     ``transparency_nrmse`` that over the RMS of ``κ f_e^d`` there (0: the hand meets exactly the
     scaled environment; both nan without contact).
     """
-    touching = delayed(np.any(s["f_e_true"] != 0.0, axis=1), int(round(delay_s / dt)))
+    touching = delayed(in_contact(s), int(round(delay_s / dt)))
     if not touching.any():
         return {"transparency_rmse": float("nan"), "transparency_nrmse": float("nan")}
     want = s["f_e_echo"][touching] @ np.asarray(kappa).T
