@@ -176,9 +176,7 @@ def main() -> int:
                         f"wall times: {wall_verdict}. A case's run time on the worker: {run_verdict}. Dask's "
                         f"dispatch cost per case is {share[('Dask LocalCluster', w)]:.1%} of a case's time "
                         f"({'within' if share[('Dask LocalCluster', w)] <= 0.10 else 'above'} the 10 % aim).")
-    lines += ["", *verdicts, "", "With 2 workers on 2 cores the machine's other processes (the client, the scheduler, "
-              "anything else running) take from the workers' share, so the 2-worker rows measure the machine as "
-              "much as the dispatch.", ""]
+    lines += ["", *verdicts, ""]
     section = "\n".join(lines)
     text = args.out.read_text() if args.out.exists() else ""
     pattern = re.compile(re.escape(SECTION) + r".*?(?=^## |\Z)", re.S | re.M)
