@@ -47,7 +47,7 @@ from teleop_lab.shared.analysis.figures import (  # noqa: E402
     shade,
 )
 from teleop_lab.shared.analysis.metrics import channel_energy, delayed  # noqa: E402
-from teleop_lab.shared.factory import force_scale, matrix  # noqa: E402
+from teleop_lab.shared.factory import force_scale, make_robot, matrix  # noqa: E402
 from teleop_lab.shared.results import Result  # noqa: E402
 from teleop_lab.shared.scenario import Scenario, load  # noqa: E402
 from teleop_lab.shared.sweep import CASE_TIMEOUT_S, run_case  # noqa: E402
@@ -85,6 +85,12 @@ CASES = [
          (("operator.start_s", 1.0), ("operator.stop_s", 3.0))),
     Case("2dof-sine", "paper-2dof-sine", "case 2 input 1, 2-DOF, sinusoidal f_h, T = 250 ms", 3.0),
     Case("2dof-random", "paper-2dof-random", "case 2 input 2, 2-DOF, random f_h, T = 500 ms", 3.0),
+]
+#: Not the paper's: its cases on coarse encoders, where a differentiator has few counts to work with. They run
+#: over the seeds only, as ``ismc`` and as ``ismc-fd``.
+COARSE_CASES = [
+    Case("coarse-1dof", "coarse-1dof-small", "1-DOF, small motion (0.03 N m RMS), T = 0, 12-bit encoder", 3.0),
+    Case("coarse-2dof", "coarse-2dof-random", "case 2 input 2, random f_h, T = 500 ms, 13-bit encoder", 3.0),
 ]
 
 # Paper figure -> (case, caption as printed).
@@ -141,15 +147,19 @@ def run_all(quick: bool, log: bool = True) -> dict[tuple[str, str], Result]:
 SEEDS = 20
 #: What each seeded run reports (case_metrics' names): the comparisons of results.md are made of them.
 SEED_METRICS = ("tracking_nrmse_free", "vel_rmse_obs", "vel_rmse_fd", "manifold_rms")
-#: What each case runs over the seeds: the two feed-forwards of eq. 9, and (MISMATCH_CASES only) a slave whose
-#: true inertia is off the controller's model by these shares (eq. 24: the nominal ``M̂_s`` in the law).
+#: What each case runs over the seeds: the two feed-forwards of eq. 9, the ISMC fed by finite differences
+#: (``fd``: ``ismc-fd``, eq. 9 exact), and (MISMATCH_CASES only) a slave whose true inertia is off the
+#: controller's model by these shares (eq. 24: the nominal ``M̂_s`` in the law). COARSE_CASES: ``exact``, ``fd``.
 MISMATCHES = (0.5, -0.3)
 MISMATCH_CASES = ("1dof-T2", "2dof-random")
 
 
 def variants(case: Case) -> dict[str, tuple[str, dict[str, object]]]:
     """The seeded variants of ``case``: name -> (feed-forward, further overrides)."""
-    out: dict[str, tuple[str, dict[str, object]]] = {"exact": ("exact", {}), "paper": ("paper", {})}
+    out: dict[str, tuple[str, dict[str, object]]] = {"exact": ("exact", {}), "fd": ("exact", {"controller": "ismc-fd"})}
+    if case in COARSE_CASES:
+        return out
+    out["paper"] = ("paper", {})
     if case.key in MISMATCH_CASES:
         out |= {f"mass{m:+.0%}": ("exact", {"slave.mass_mismatch": m}) for m in MISMATCHES}
     return out
@@ -159,7 +169,7 @@ def seed_case(job: tuple[str, str, bool, int]) -> dict[str, float]:
     """One seeded run of a case (on a worker): ``(case key, variant, quick, seed)`` -> its SEED_METRICS
     (NaN if it diverged)."""
     key, variant, quick, seed = job
-    case = next(c for c in CASES if c.key == key)
+    case = next(c for c in CASES + COARSE_CASES if c.key == key)
     ff, extra = variants(case)[variant]
     # Both draws: the sensors' and the channel's (``seed``) and the operator's random force (its own seed).
     sc = scenario_of(case, ff, quick, {"seed": seed, "operator.seed": seed, **extra})
@@ -192,7 +202,8 @@ def run_seeds(quick: bool, seeds: int, jobs: int) -> dict[tuple[str, str], dict[
     draws, ``shared/seeds.py``, and as ``operator.seed``, the operator's random force), on ``jobs``
     processes: per ``(case, variant)`` the interval of each of SEED_METRICS (over the runs that did not
     diverge: its ``n``)."""
-    items = [((c.key, v, s), (c.key, v, quick, s)) for c in CASES for v in variants(c) for s in range(seeds)]
+    items = [((c.key, v, s), (c.key, v, quick, s)) for c in CASES + COARSE_CASES for v in variants(c)
+             for s in range(seeds)]
     outcomes = _run_cases(seed_case, items, jobs, "seeds")
     values: dict[tuple[str, str], dict[str, list[float]]] = {}
     for out in outcomes:
@@ -245,6 +256,51 @@ def ismc_felt_stiffness(sc: Scenario, k_e: float) -> float:
     K_m, K_f, K_s, K_p = (float(np.ravel(v)[0]) for v in (sc.master.K_bar, sc.master.K_f, sc.slave.K_bar,
                                                             sc.slave.K_p))
     return K_m + K_f * K_p * K_s * (1.0 if math.isinf(k_e) else k_e / (K_s + k_e))
+
+
+#: Contact with a stiff wall: the same push and stop as the stiffness sweep (the larger push), at T = 0 and at
+#: case 1's T = 2 s, every law and wall stiffness; one run per cell (a constant push has no random draw).
+CONTACT_DELAYS = (0.0, 2.0)
+CONTACT_PUSH = PUSHES[-1]
+
+
+def contact_scenario(law: str, k_e: float, delay: float, quick: bool) -> Scenario:
+    # The run lasts the delay longer: the slave starts moving T after the push.
+    sc = stiffness_scenario(law, k_e, CONTACT_PUSH, quick)
+    return load("paper-1dof", {"controller": law, "channel.delay": delay, "wall.position": sc.wall.position,
+                               "wall.stiffness": k_e, "operator.kind": "step", "operator.amplitude": [CONTACT_PUSH],
+                               "duration": sc.duration + delay})
+
+
+def contact_case(job: tuple[str, float, float, bool]) -> dict[str, float]:
+    """One push into the wall (on a worker): ``(law, k_e, delay, quick)`` -> metrics.wall_contact of the
+    slave joint's depth past the stop, and its largest torque; NaN where the run diverged."""
+    law, k_e, delay, quick = job
+    r = run_case(contact_scenario(law, k_e, delay, quick))
+    if r.error:
+        return {"max_depth": math.nan, "overshoot": math.nan, "bounces": math.nan, "max_torque": math.nan}
+    w = r.scenario.wall
+    # The 1-DOF joint is its own task space: the depth is the joint's angle past the stop (normal ±1).
+    depth = float(np.sign(w.normal[0])) * r.series["q_s"][:, 0] - w.position
+    return {**M.wall_contact(r.series, depth), "max_torque": float(np.max(np.abs(r.series["u_s"])))}
+
+
+def run_contact(quick: bool, jobs: int) -> dict[tuple[str, float, float], dict[str, float]]:
+    """:func:`contact_case` for every law, wall stiffness and delay, on ``jobs`` processes."""
+    items = [((law, k, T), (law, k, T, quick)) for T in CONTACT_DELAYS for law in STIFF_LAWS for k in STIFFNESSES]
+    outs = _run_cases(contact_case, items, jobs, "contact")
+    nan = {"max_depth": math.nan, "overshoot": math.nan, "bounces": math.nan, "max_torque": math.nan}
+    return {o.key: (o.value if not o.error else nan) for o in outs}  # type: ignore[misc]
+
+
+def explicit_stiffness_bound(sc: Scenario) -> float:
+    """The stiffest wall the simulation itself integrates stably: semi-implicit Euler (shared/blocks/plant.py)
+    on the slave's inertia ``m`` against an undamped spring ``k`` is stable for ``ω Ts < 2``, ``k < 4 m / Ts²``."""
+    import pinocchio as pin
+
+    robot = make_robot(sc.slave.robot, "slave.robot")
+    m = float(pin.crba(robot.model, robot.data, robot.q0)[0, 0])
+    return 4.0 * m / sc.dt ** 2
 
 
 # --- figures -------------------------------------------------------------------------------------
@@ -569,7 +625,8 @@ def provenance() -> str:
 
 def write_results(runs: dict[tuple[str, str], Result], figs: dict[str, dict[str, object]], path: Path,
                   quick: bool, seeds: dict[tuple[str, str], dict[str, seedstats.Interval]],
-                  stiffness: dict[tuple[str, float], dict[str, float]], seed_count: int) -> None:
+                  stiffness: dict[tuple[str, float], dict[str, float]], seed_count: int,
+                  contact: dict[tuple[str, float, float], dict[str, float]]) -> None:
     cm = {k: case_metrics(r) for k, r in runs.items()}
     ll = llewellyn_facts()
     commit = provenance()
@@ -791,6 +848,8 @@ def write_results(runs: dict[tuple[str, str], Result], figs: dict[str, dict[str,
             f"value stays below `K̄_m + K_f K_p K̄_s` = {ismc_felt_stiffness(sc0, math.inf):.3g} N m/rad, of which "
             f"{float(np.ravel(sc0.master.K_bar)[0]):g} is the master impedance's own `K̄_m`, felt in free motion too.")
     add("")
+    _write_contact(add, contact, quick)
+    _write_fd_and_coarse(add, seeds, quick, n_seeds)
     add("### Llewellyn's criterion (eq. 39) does not hold at the paper's own delay")
     add("")
     t1, t2 = ll["table1"], ll["table2"]
@@ -872,6 +931,94 @@ TABLE2_NOTES = [
     "The master of case 1 has physical inertia 0.0006 and desired 0.0005: eq. 3 needs `f_h` (a force cell, "
     "as the paper says); case 2's master is virtual with `M̄_m = M_m` (Remark 1).",
 ]
+
+
+def _write_contact(add: Callable[[str], None], contact: dict[tuple[str, float, float], dict[str, float]],
+                   quick: bool) -> None:
+    """The section on contact with stiff walls (:func:`run_contact`)."""
+    sc = contact_scenario(STIFF_LAWS[0], STIFFNESSES[0], CONTACT_DELAYS[-1], quick)
+    bound = explicit_stiffness_bound(sc)
+    add("### Contact with a stiff wall: how deep, how far past rest, how often it bounces")
+    add("")
+    add(f"The stiffness sweep's stop (at {sc.wall.position:g} rad) and its larger push ({CONTACT_PUSH:g} N m from "
+        f"t = 0), at T = {' and '.join(f'{T:g} s' for T in CONTACT_DELAYS)}, one run per cell (a constant push has "
+        f"no random draw), {sc.duration - CONTACT_DELAYS[-1]:g} s plus the delay (`metrics.wall_contact`). Each "
+        "cell: the deepest penetration past the stop and the *overshoot* (that depth minus the mean depth over the "
+        "last second, where the slave came to rest), both in mrad, and the *bounces*: how often the contact was "
+        "lost and made again after the first contact. Stiffer walls than these are not the controllers' test: "
+        f"the simulation's own integrator (semi-implicit Euler on the slave's inertia at `Ts` = {sc.dt * 1e3:g} ms) "
+        f"is stable against an undamped wall only below `4 m / Ts²` = {bound:.4g} N m/rad"
+        + (f", and the stiffest here is {max(STIFFNESSES):g}." if max(STIFFNESSES) < bound else
+           f", which the stiffest here, {max(STIFFNESSES):g}, exceeds: its cells measure the integrator too."))
+    add("")
+    add("| law | T (s) | " + " | ".join(f"k_e = {k:g}" for k in STIFFNESSES) + " |")
+    add("|---|---|" + "---|" * len(STIFFNESSES))
+
+    def cell(v: dict[str, float]) -> str:
+        if not math.isfinite(v["bounces"]):
+            return "diverged"
+        return f"{v['max_depth'] * 1e3:.3g} / {v['overshoot'] * 1e3:.3g} / {int(v['bounces'])}"
+
+    for T in CONTACT_DELAYS:
+        for law in STIFF_LAWS:
+            add(f"| {law} | {T:g} | " + " | ".join(cell(contact[(law, k, T)]) for k in STIFFNESSES) + " |")
+    add("")
+    for T in CONTACT_DELAYS:
+        for law in STIFF_LAWS:
+            cells = {k: contact[(law, k, T)] for k in STIFFNESSES}
+            diverged = [k for k, v in cells.items() if not math.isfinite(v["bounces"])]
+            ran = {k: int(v["bounces"]) for k, v in cells.items() if math.isfinite(v["bounces"])}
+            bounced = [(k, b) for k, b in ran.items() if b > 0]
+            calm = [k for k, b in ran.items() if b == 0]
+            parts = []
+            if bounced:
+                parts.append("bounces at " + ", ".join(f"k_e = {k:g} ({b} time{'s' if b > 1 else ''})"
+                                                       for k, b in bounced))
+            if calm:
+                parts.append("no bounce at any wall" if len(calm) == len(cells) else
+                             "none at " + ", ".join(f"{k:g}" for k in calm))
+            if diverged:
+                parts.append("diverged at " + ", ".join(f"{k:g}" for k in diverged))
+            add(f"- {law}, T = {T:g} s: " + "; ".join(parts) + ".")
+    add("")
+
+
+def _write_fd_and_coarse(add: Callable[[str], None], seeds: dict[tuple[str, str], dict[str, seedstats.Interval]],
+                         quick: bool, n_seeds: int) -> None:
+    """The section on ``ismc-fd`` against ``ismc`` over every case, and on the coarse encoders."""
+    add("### The ISMC on finite differences (`ismc-fd`), and on coarse encoders")
+    add("")
+    add("`ismc-fd` is the same slave law fed by a backward difference of the encoder through a 20 Hz low-pass "
+        "instead of the super-twisting observer (eq. 41–45). Every case ran with both over the same "
+        f"{n_seeds} seeds (eq. 9 exact), and so did two cases on coarser encoders than the paper's 17 bits. The "
+        "velocity columns compare the two estimators on the same encoder readings of the `ismc` runs, against "
+        "the quantisation floor `Δ/(Ts√6)` (`Δ` one count: the RMS error of a backward difference whose two "
+        "readings each carry an independent quantisation error, uniform over one count). A difference is "
+        "said only where the intervals separate.")
+    add("")
+    add("| case | encoder | NRMSE free, ismc | NRMSE free, ismc-fd | I_e RMS, ismc | I_e RMS, ismc-fd | "
+        "vel RMSE observer | vel RMSE FD + 20 Hz | floor `Δ/(Ts√6)` |")
+    add("|---|---|---|---|---|---|---|---|---|")
+    for case in CASES + COARSE_CASES:
+        sc = scenario_of(case, "exact", quick)
+        counts = sc.encoder.counts_per_rev
+        floor = 2 * math.pi / counts / (sc.dt * math.sqrt(6))
+        ob, fd = seeds[(case.key, "exact")], seeds[(case.key, "fd")]
+        add(f"| {case.label} | {math.log2(counts):.3g} bit | {_iv(ob['tracking_nrmse_free'])} | "
+            f"{_iv(fd['tracking_nrmse_free'])} | {_iv(ob['manifold_rms'])} | {_iv(fd['manifold_rms'])} | "
+            f"{_iv(ob['vel_rmse_obs'])} | {_iv(ob['vel_rmse_fd'])} | {floor:.4g} |")
+    add("")
+    for case in CASES + COARSE_CASES:
+        ob, fd = seeds[(case.key, "exact")], seeds[(case.key, "fd")]
+        track = seedstats.compare_sentence("NRMSE free", "ismc", ob["tracking_nrmse_free"], "ismc-fd",
+                                           fd["tracking_nrmse_free"])[0]
+        line = f"- {case.label}: {track}"
+        if case in COARSE_CASES:
+            vel = seedstats.compare_sentence("velocity RMSE", "the observer", ob["vel_rmse_obs"], "FD + 20 Hz",
+                                             ob["vel_rmse_fd"])[0]
+            line += f" {vel[0].upper()}{vel[1:]}"
+        add(line)
+    add("")
 
 
 def _iv(iv: seedstats.Interval) -> str:
@@ -1057,6 +1204,7 @@ def main(argv: list[str] | None = None) -> int:
     (figdir / "figures.json").write_text(json.dumps({**figs, **extra}, indent=2) + "\n")
     seeds = run_seeds(args.quick, seed_count, args.jobs)
     stiffness = run_stiffness(args.quick, args.jobs)
-    write_results(runs, figs, args.out / "results.md", args.quick, seeds, stiffness, seed_count)
+    contact = run_contact(args.quick, args.jobs)
+    write_results(runs, figs, args.out / "results.md", args.quick, seeds, stiffness, seed_count, contact)
     print(f"wrote {len(figs) + len(extra)} figures to {figdir} and {args.out / 'results.md'}")
     return 0

@@ -356,6 +356,13 @@ def test_experiment_and_report_refuse_an_out_that_is_a_file_before_running(tmp_p
 # --- logs: the proxy stops without Zenoh errors; no colour codes in files ---------------------
 
 
+# Zenoh's own error when a sample arrives before the declaration of the key expression it names,
+# logged 1.1 s after netem was ready while its links came up: a race inside Zenoh between declarations
+# and data on a new link (eclipse-zenoh/zenoh#2529), not a line of ours and not a stop (seen once, in
+# the CI run of stop 25).
+ZENOH_LINK_RACE = "zenoh::api::session: Received Data for unknown expr_id"
+
+
 def test_netem_stops_without_error_lines_and_logs_no_colour_codes_into_files(tmp_path: Path) -> None:
     st = Stack(tmp_path, clock="realtime", delay=0.05).boot(("slave", "master"), track=False)
     try:
@@ -371,7 +378,8 @@ def test_netem_stops_without_error_lines_and_logs_no_colour_codes_into_files(tmp
             lines = procs.log_lines(tmp_path, f"netem{run}")
             assert any("zenoh::" in line for line in lines)  # Zenoh's logger did write into the file
             assert not [line for line in lines if "\x1b[" in line]
-            assert not [line for line in lines if " ERROR " in line or " WARN " in line], lines
+            assert not [line for line in lines if (" ERROR " in line or " WARN " in line)
+                        and ZENOH_LINK_RACE not in line], lines
             assert lines[-1].endswith("netem INFO stopped")
     finally:
         st.close()

@@ -167,19 +167,58 @@ def test_reproduce_results_name_what_the_paper_gets_wrong(quick_reproduction: Pa
         assert f"**Fig. {fig}**" in text
 
 
+def section(text: str, heading: str) -> list[str]:
+    """The lines of results.md under ``heading`` (a line starting with it), up to the next heading."""
+    lines = text.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith(heading))
+    end = next((i for i in range(start + 1, len(lines)) if lines[i].startswith("#")), len(lines))
+    return lines[start + 1:end]
+
+
 def test_reproduce_makes_every_comparison_over_seeds_and_measures_what_the_operator_feels(
         quick_reproduction: Path) -> None:
     text = (quick_reproduction / "results.md").read_text()
     # --quick: 2 seeds per case and variant; every case's two comparisons are stated with their intervals.
     assert "## Over 2 seeds" in text
-    rows = [line for line in text.splitlines() if line.startswith("- case ") and "NRMSE free:" in line]
+    rows = [line for line in section(text, "## Over 2 seeds") if line.startswith("- case ") and "NRMSE free:" in line]
     assert len(rows) == len(reproduce.CASES)
     assert all("Velocity RMSE:" in r and ("not resolved" in r or "the intervals separate" in r) for r in rows)
     # The mass mismatch: a verdict on Prop. 2.3 per case and share, from the bounded runs and I_e's interval.
     verdicts = [line for line in text.splitlines() if "Prop. 2.3:" in line]
     assert len(verdicts) == len(reproduce.MISMATCH_CASES) * len(reproduce.MISMATCHES)
     # The stiffness sweep: a K_t for every law and wall, and ismc's against its statics.
-    table = [line for line in text.splitlines() if line.startswith(tuple(f"| {law} |" for law in reproduce.STIFF_LAWS))]
+    felt = section(text, "### What the operator feels")
+    table = [line for line in felt if line.startswith(tuple(f"| {law} |" for law in reproduce.STIFF_LAWS))]
     assert len(table) == len(reproduce.STIFF_LAWS)
     assert all(line.count("|") == len(reproduce.STIFFNESSES) + 2 for line in table)
     assert "ismc against its statics (eq. 3 and eq. 7 at rest): the simulated `K_t` is within" in text
+
+
+def test_reproduce_reports_stiff_wall_contact_ismc_fd_and_the_coarse_encoders(quick_reproduction: Path) -> None:
+    text = (quick_reproduction / "results.md").read_text()
+    # Contact: a cell per law, delay and wall, each a depth / overshoot / bounce count or "diverged",
+    # and one sentence per law and delay whose bounce counts are the table's.
+    contact = section(text, "### Contact with a stiff wall")
+    rows = [line for line in contact if line.startswith(tuple(f"| {law} |" for law in reproduce.STIFF_LAWS))]
+    assert len(rows) == len(reproduce.STIFF_LAWS) * len(reproduce.CONTACT_DELAYS)
+    for row in rows:
+        cells = [c.strip() for c in row.strip("|").split("|")][2:]
+        assert len(cells) == len(reproduce.STIFFNESSES)
+        assert all(c == "diverged" or len(c.split(" / ")) == 3 for c in cells), row
+    said = [line for line in contact if line.startswith(tuple(f"- {law}, T = " for law in reproduce.STIFF_LAWS))]
+    assert len(said) == len(rows)
+    for row, line in zip(rows, said, strict=True):
+        cells = [c.strip() for c in row.strip("|").split("|")][2:]
+        bounced = [k for k, c in zip(reproduce.STIFFNESSES, cells, strict=True) if c != "diverged"
+                   and int(c.split(" / ")[2]) > 0]
+        assert ("no bounce at any wall" in line) == (not bounced and "diverged" not in row), line
+        assert all(f"k_e = {k:g} (" in line for k in bounced), line
+    # ismc-fd against ismc on every case, and the two coarse encoders' estimators, each with its verdict.
+    fd = section(text, "### The ISMC on finite differences")
+    cases = reproduce.CASES + reproduce.COARSE_CASES
+    assert len([line for line in fd if line.startswith("| ") and " bit |" in line]) == len(cases)
+    verdicts = [line for line in fd if line.startswith("- ")]
+    assert [v.split(":")[0][2:] for v in verdicts] == [c.label for c in cases]
+    assert all(("not resolved" in v or "the intervals separate" in v) for v in verdicts)
+    assert sum("Velocity RMSE:" in v for v in verdicts) == len(reproduce.COARSE_CASES)
+    assert "| 12 bit |" in text and "| 13 bit |" in text

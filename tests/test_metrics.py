@@ -147,3 +147,30 @@ def test_the_stiffness_the_ismc_operator_feels_is_what_eq3_and_eq7_give_at_rest(
         model = reproduce.ismc_felt_stiffness(reproduce.stiffness_scenario("ismc", k_e, 0.3, True), k_e)
         assert felt["unsettled"] <= 0.1, felt
         assert abs(felt["K_t"] / model - 1) < 0.02, (k_e, felt, model)
+
+
+def test_wall_contact_counts_a_bounce_and_the_overshoot_past_rest() -> None:
+    # In, out, in again: the depth peaks at 10 mrad, leaves the wall, returns and rests at 5 mrad.
+    depth = np.concatenate([np.linspace(-0.01, 0.01, 200), np.linspace(0.01, -0.002, 100),
+                            np.linspace(-0.002, 0.005, 100), np.full(1600, 0.005)])
+    s = {"t": np.arange(depth.size) * 1e-3, "f_e_true": (5.0 * np.maximum(depth, 0.0))[:, None]}
+    got = M.wall_contact(s, depth, tail_s=1.0)
+    assert got["bounces"] == 1.0
+    assert np.isclose(got["max_depth"], 0.01) and np.isclose(got["overshoot"], 0.005)
+    free = {"t": s["t"], "f_e_true": np.zeros((depth.size, 1))}
+    assert M.wall_contact(free, np.full(depth.size, -0.1)) == {"max_depth": 0.0, "overshoot": 0.0, "bounces": 0.0}
+
+
+def test_a_push_into_the_wall_comes_to_rest_at_the_depth_of_the_ismc_statics() -> None:
+    # Eq. 3 and eq. 7 at rest with f_e = k_e δ: K̄_s (q_wall + δ − K_p q_m) = −k_e δ, K̄_m q_m = f_h − K_f k_e δ.
+    from teleop_lab.shared import reproduce
+
+    k_e = 50.0
+    sc = reproduce.contact_scenario("ismc", k_e, 0.0, True)
+    K_m, K_f, K_s, K_p = (float(np.ravel(v)[0]) for v in (sc.master.K_bar, sc.master.K_f, sc.slave.K_bar,
+                                                            sc.slave.K_p))
+    f_h, q_w = reproduce.CONTACT_PUSH, sc.wall.position
+    delta = K_s * (K_p * f_h / K_m - q_w) / (K_s + k_e + K_s * K_p * K_f * k_e / K_m)
+    got = reproduce.contact_case(("ismc", k_e, 0.0, True))
+    rest = got["max_depth"] - got["overshoot"]
+    assert got["bounces"] == 0.0 and abs(rest / delta - 1) < 0.02, (got, delta)

@@ -306,6 +306,25 @@ def felt_stiffness(s1: dict[str, np.ndarray], s2: dict[str, np.ndarray], tail_s:
             "unsettled": max(sd1, sd2) / abs(dx) if dx != 0 else float("inf")}
 
 
+def wall_contact(s: dict[str, np.ndarray], depth: np.ndarray, tail_s: float = 1.0) -> dict[str, float]:
+    """How the slave meets a wall: ``depth`` is its penetration ``n·x − position`` per sample (rad for
+    the 1-DOF joint; the caller computes it from the task position).
+
+    Returns ``max_depth`` (the deepest penetration, 0 without contact), ``overshoot`` (``max_depth``
+    minus the mean depth over the last ``tail_s``: how far the impact carried it past where it came to
+    rest) and ``bounces`` (how often the contact was lost and made again after the first contact;
+    contact as :func:`in_contact`, the true contact force not 0).
+    """
+    touching = in_contact(s)
+    if not touching.any():
+        return {"max_depth": 0.0, "overshoot": 0.0, "bounces": 0.0}
+    max_depth = float(np.max(np.maximum(depth, 0.0)))
+    tail = s["t"] >= s["t"][-1] - tail_s
+    made = int(np.count_nonzero(touching[1:] & ~touching[:-1])) + int(touching[0])
+    return {"max_depth": max_depth, "overshoot": max_depth - float(np.mean(np.maximum(depth[tail], 0.0))),
+            "bounces": float(made - 1)}
+
+
 def position_drift(s: dict[str, np.ndarray], *, K_p: np.ndarray, delay_s: float, dt: float,
                    tail: float = 0.25) -> float:
     """Steady offset between the slave and the delayed master: ``max_j |mean(q_s − K_p q_m(t − T))|``
