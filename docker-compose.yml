@@ -113,6 +113,8 @@ services:
               --scenario, "${TELEOP_SCENARIO:-paper-2dof-sine}"]   # the run's seed and dt, as the sites
     environment:
       TELEOP_DELAY: "${TELEOP_DELAY:-0.25}"   # one way, both directions; the paper's T
+      TELEOP_DELAY_FORWARD: "${TELEOP_DELAY_FORWARD:-}"   # master -> slave on its own (T1); empty: TELEOP_DELAY
+      TELEOP_DELAY_BACK: "${TELEOP_DELAY_BACK:-}"         # slave -> master on its own (T2); empty: TELEOP_DELAY
       TELEOP_CLOCK: "${TELEOP_CLOCK:-realtime}"
       TELEOP_PACE: "${TELEOP_PACE:-0}"   # lockstep: simulated s per wall s at most (1 to drive it from the page)
     networks: [master_site, slave_site]

@@ -7,10 +7,14 @@ re-encoded. An undecodable payload is forwarded too (a proxy forwards what it is
 receivers validate and count), and counted as ``undecodable`` (header unreadable or ``t_send``
 not finite) with no age sample.
 
-Settings (``delay``, ``jitter``, ``loss``, ``seed``; on the lockstep clock also ``pace``) are changed
-at run time on ``<prefix>/netem/config``: ``get`` returns them as JSON; ``get``
-with a JSON payload (or selector parameters, ``?delay=0.5``) or a ``put`` sets some of them; a bad
-value gets an error reply naming the field and changes nothing. Once a second it publishes JSON
+Settings (``delay``, ``delay_forward``, ``delay_back``, ``jitter``, ``loss``, ``seed``; on the
+lockstep clock also ``pace``) are changed at run time on ``<prefix>/netem/config``: ``get`` returns
+them as JSON; ``get`` with a JSON payload (or selector parameters, ``?delay=0.5``) or a ``put`` sets
+some of them; a bad value gets an error reply naming the field and changes nothing. ``delay`` is
+both directions' ``T``; ``delay_forward`` (``T1``, master -> slave) and ``delay_back`` (``T2``,
+slave -> master) set one direction on its own, ``null`` returns it to ``delay``. An update that sets
+``delay`` and not a direction's own returns that direction to it: ``{"delay": 0.5}`` always means
+0.5 s each way. ``get`` reports both directions' delays as numbers. Once a second it publishes JSON
 statistics on ``<prefix>/netem/stats``.
 """
 
@@ -29,7 +33,7 @@ from dataclasses import asdict, replace
 import zenoh
 
 from teleop_lab.netem.lockstep import LockstepDirection, ProxyClock, check_pace
-from teleop_lab.shared.blocks.channel import ChannelParams, DelayLine, direction
+from teleop_lab.shared.blocks.channel import ChannelParams, DelayLine, directions
 from teleop_lab.shared.codec import DecodeError, DropCounter, Header, peek_header
 from teleop_lab.shared.config import parse_object
 from teleop_lab.shared.scenario_flags import PlainHelpFormatter
@@ -48,11 +52,29 @@ from teleop_lab.shared.transport.zenoh_cli import (
 
 log = logging.getLogger("teleop.netem")
 SETTINGS = ("delay", "jitter", "loss", "seed")
+#: One direction's own delay (s), or None: ``delay``'s.
+SPLIT = ("delay_forward", "delay_back")
 
 
 def parse_settings(text: str | bytes, current: ChannelParams) -> ChannelParams:
     """Apply a JSON object of (some) settings to ``current``; raises ValueError naming the field."""
     return apply_settings(parse_object(text, SETTINGS, "config"), current)
+
+
+def apply_split(changes: dict, current: dict[str, float | None]) -> dict[str, float | None]:
+    """The directions' own delays after ``changes`` (which may hold ``delay`` and keys of ``SPLIT``):
+    a direction set to a number keeps it, ``null`` or an update of ``delay`` without it returns it to
+    ``delay``. Raises ValueError naming the field."""
+    out = {k: (None if "delay" in changes else v) for k, v in current.items()}
+    for key in SPLIT:
+        if key not in changes:
+            continue
+        value = changes[key]
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int | float)
+                                  or not math.isfinite(value) or value < 0):
+            raise ValueError(f"config.{key} = {value!r}: must be a number of seconds >= 0, or null (as delay)")
+        out[key] = None if value is None else float(value)
+    return out
 
 
 def apply_settings(changes: dict, current: ChannelParams) -> ChannelParams:
@@ -190,17 +212,21 @@ class Direction:
 class Netem:
     """The proxy: two directions sharing one set of settings."""
 
-    def __init__(self, session: zenoh.Session, prefix: str, params: ChannelParams, clock: str = "realtime") -> None:
+    def __init__(self, session: zenoh.Session, prefix: str, params: ChannelParams, clock: str = "realtime",
+                 split: dict[str, float | None] | None = None) -> None:
         self.keys, self.params, self._lock = Keys(prefix), params, threading.Lock()
+        #: Each direction's own delay (``SPLIT``), None where it is ``params.delay``.
+        self.split = apply_split(split or {}, dict.fromkeys(SPLIT))
         k = self.keys
+        down, up = directions(params, self.split["delay_forward"], self.split["delay_back"])
         self.dirs: dict[str, Direction | LockstepDirection]
         if clock == "lockstep":
-            self.dirs = {"master/state": LockstepDirection(session, k.link_master_state, direction(params, "down")),
-                         "slave/state": LockstepDirection(session, k.link_slave_state, direction(params, "up"))}
+            self.dirs = {"master/state": LockstepDirection(session, k.link_master_state, down),
+                         "slave/state": LockstepDirection(session, k.link_slave_state, up)}
         else:
             self.dirs = {
-                "master/state": Direction(session, k.master_state, k.link_master_state, direction(params, "down")),
-                "slave/state": Direction(session, k.slave_state, k.link_slave_state, direction(params, "up")),
+                "master/state": Direction(session, k.master_state, k.link_master_state, down),
+                "slave/state": Direction(session, k.slave_state, k.link_slave_state, up),
             }
         self.clock: ProxyClock | None = None
         # BLOCK: the stats carry the seqs that reached the proxy and those it dropped (as a site's do).
@@ -211,21 +237,25 @@ class Netem:
 
     def settings(self) -> dict:
         """The channel's settings, and the lockstep clock's ``pace`` when the proxy owns that clock."""
-        return {**asdict(self.params), **({"pace": self.clock.pace} if self.clock is not None else {})}
+        down, up = directions(self.params, self.split["delay_forward"], self.split["delay_back"])
+        return {**asdict(self.params), "delay_forward": down.delay, "delay_back": up.delay,
+                **({"pace": self.clock.pace} if self.clock is not None else {})}
 
     def update(self, text: str | bytes) -> ChannelParams:
         """Validate and apply settings JSON to both directions at once; ValueError changes nothing."""
         with self._lock:
-            changes = parse_object(text, (*SETTINGS, "pace"), "config")
+            changes = parse_object(text, (*SETTINGS, *SPLIT, "pace"), "config")
             pace = changes.pop("pace", None)
             if pace is not None:
                 if self.clock is None:
                     raise ValueError("config.pace: only the lockstep clock has a pace (this proxy runs on real time)")
                 pace = check_pace(pace)
-            new = apply_settings(changes, self.params)
-            self.dirs["master/state"].configure(direction(new, "down"))
-            self.dirs["slave/state"].configure(direction(new, "up"))
-            self.params = new
+            split = apply_split(changes, self.split)
+            new = apply_settings({k: v for k, v in changes.items() if k not in SPLIT}, self.params)
+            down, up = directions(new, split["delay_forward"], split["delay_back"])
+            self.dirs["master/state"].configure(down)
+            self.dirs["slave/state"].configure(up)
+            self.params, self.split = new, split
             if pace is not None:
                 self.clock.set_pace(pace)
         log.info("settings %s", json.dumps(self.settings()))
@@ -271,6 +301,18 @@ def _env_delay() -> float:
         return float(value)
     except ValueError:
         raise ValueError(f"TELEOP_DELAY={value!r} is not a number of seconds") from None
+
+
+def _env_split(key: str) -> float | None:
+    """``TELEOP_DELAY_FORWARD`` / ``TELEOP_DELAY_BACK`` (for ``delay_forward`` / ``delay_back``), or None."""
+    name = f"TELEOP_{key.upper()}"
+    value = os.environ.get(name, "")
+    if not value:
+        return None
+    try:
+        return float(value)
+    except ValueError:
+        raise ValueError(f"{name}={value!r} is not a number of seconds") from None
 
 
 def _pace_of(args: argparse.Namespace) -> float:
@@ -330,6 +372,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="teleop netem", description=__doc__.splitlines()[0],
                                      formatter_class=PlainHelpFormatter)
     parser.add_argument("--delay", type=float, default=None, help="one-way delay in s (env TELEOP_DELAY; 0)")
+    parser.add_argument("--delay-forward", type=float, default=None, metavar="T1",
+                        help="master -> slave delay in s, instead of --delay for that direction "
+                             "(env TELEOP_DELAY_FORWARD)")
+    parser.add_argument("--delay-back", type=float, default=None, metavar="T2",
+                        help="slave -> master delay in s, instead of --delay for that direction "
+                             "(env TELEOP_DELAY_BACK)")
     parser.add_argument("--jitter", type=float, default=0.0, help="extra uniform delay in [0, jitter] s")
     parser.add_argument("--loss", type=float, default=0.0, help="drop probability in [0, 1]")
     parser.add_argument("--seed", type=int, default=None,
@@ -360,6 +408,8 @@ def main(argv: list[str] | None = None) -> int:
         args.dt = dt
         delay = _env_delay() if args.delay is None else args.delay
         params = ChannelParams(delay=delay, jitter=args.jitter, loss=args.loss, seed=seed)
+        split = {key: _env_split(key) if getattr(args, key) is None else getattr(args, key) for key in SPLIT}
+        split = apply_split(split, dict.fromkeys(SPLIT))
         conf = config_from_args(args)
         clock = clock_from(args)
         if not (args.dt > 0 and math.isfinite(args.dt)):
@@ -376,7 +426,7 @@ def main(argv: list[str] | None = None) -> int:
     install_stop_handlers(stop)
     init_zenoh_log("error")
     with zenoh.open(conf) as session:
-        netem = Netem(session, args.prefix, params, clock)
+        netem = Netem(session, args.prefix, params, clock, split)
         if clock == "lockstep":
             steps = None if args.duration is None else int(round(args.duration / args.dt))
             netem.clock = ProxyClock(session, netem.keys, netem.dirs["master/state"], netem.dirs["slave/state"],

@@ -93,7 +93,8 @@ def main() -> int:
             big.close()
 
             page.get_by_role("button", name="Start recording").click(force=True)
-            page.get_by_label("Delay (ms)").fill("400")
+            page.get_by_label("Delay master → slave (ms)").fill("400")
+            page.get_by_label("Delay slave → master (ms)").fill("400")
             page.wait_for_timeout(300)
             page.get_by_role("button", name="Apply network").click(force=True)
             wait_for(lambda: _says(page, "netem now: delay 400 ms"), 120.0, "the proxy to confirm 400 ms", step=0.5)

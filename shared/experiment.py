@@ -95,7 +95,7 @@ def write(result: Result, out: Path) -> list[Path]:
         np.savez_compressed(tmp / "timeseries.npz", **result.series)
         (tmp / "scenario.json").write_text(json.dumps(asdict(result.scenario), indent=2) + "\n")
         drawn = figures.paper_figures(result.series, title=result.scenario.name,
-                                      delay_s=result.scenario.channel.delay, dt=result.scenario.dt, out=tmp)
+                                      delay_s=result.scenario.channel.forward, dt=result.scenario.dt, out=tmp)
         (tmp / "figures.json").write_text(json.dumps(drawn, indent=2) + "\n")
         # The run as an MCAP record (docs/records.md), moved in with the rest.
         write_experiment_record(result, tmp / "record.mcap")

@@ -9,7 +9,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-from teleop_lab.shared.blocks.channel import ChannelParams, DelayLine, direction
+from teleop_lab.shared.blocks.channel import ChannelParams, DelayLine, directions
 from teleop_lab.shared.messages import MasterState, SlaveState, SlaveTruth
 from teleop_lab.shared.scenario import Scenario, ScenarioError, load
 from teleop_lab.shared.site_step import master_tick, slave_act, slave_sense
@@ -53,8 +53,9 @@ def build(scenario: Scenario) -> Teleop:
         raise ScenarioError("slave.robot", slave.robot.name, f"has {slave.robot.n} joints, the master {master.robot.n}")
     c = scenario.channel
     params = ChannelParams(c.delay, c.jitter, c.loss, scenario.seed)
-    down = DelayLine[MasterState](direction(params, "down"))
-    up = DelayLine[SlaveState](direction(params, "up"))
+    # T1 on the master's messages, T2 on the slave's (each direction draws from its own stream).
+    down_params, up_params = directions(params, c.forward, c.back)
+    down, up = DelayLine[MasterState](down_params), DelayLine[SlaveState](up_params)
     return Teleop(master, slave, down, up)
 
 

@@ -231,11 +231,31 @@ class TDPAConfig:
 
 @dataclass(frozen=True)
 class ChannelConfig:
-    """Attributes: delay: one-way ``T`` (s), the same both ways (``T1 = T2``); jitter, loss."""
+    """The network between the sites (the paper's ``T1`` master → slave, ``T2`` slave → master).
+
+    Attributes:
+        delay: One-way delay ``T`` (s) of both directions, unless one is set on its own below.
+        delay_forward: ``T1``, master → slave (s); left out: ``delay``.
+        delay_back: ``T2``, slave → master (s); left out: ``delay``.
+        jitter: Extra delay drawn uniformly from ``[0, jitter]`` s per message, both directions.
+        loss: Probability that a message is dropped, both directions.
+    """
 
     delay: NonNeg = 0.0
+    delay_forward: NonNeg | None = None
+    delay_back: NonNeg | None = None
     jitter: NonNeg = 0.0
     loss: Annotated[float, Check(ge=0.0, le=1.0)] = 0.0
+
+    @property
+    def forward(self) -> float:
+        """``T1``: the master → slave delay (s)."""
+        return self.delay if self.delay_forward is None else self.delay_forward
+
+    @property
+    def back(self) -> float:
+        """``T2``: the slave → master delay (s)."""
+        return self.delay if self.delay_back is None else self.delay_back
 
 
 @dataclass(frozen=True)
@@ -425,7 +445,12 @@ def _convert_plain(tp: Any, value: Any, where: str) -> Any:
         mistakes.raise_any()
         return out
     if origin in (types.UnionType, typing.Union):
-        raise TypeError(f"unsupported union at {label}")
+        # ``X | None``: a field that may be left out (None, its default: TOML has no null).
+        args = typing.get_args(tp)
+        some = [a for a in args if a is not type(None)]
+        if len(args) != 2 or len(some) != 1:
+            raise TypeError(f"unsupported union at {label}")
+        return None if value is None else _convert(some[0], value, where)
     if tp is bool:
         if not isinstance(value, bool):
             raise ScenarioError(label, value, "must be true or false")

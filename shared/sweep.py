@@ -117,7 +117,8 @@ def run_case(scenario: Scenario, reference: dict[str, np.ndarray] | None = None)
         ref = res.series if reference is None and scenario.channel.delay == 0 else reference
         with np.errstate(all="ignore"):
             res.metrics |= M.compare(res.series, ref, K_p=K_p, kappa=force_scale(scenario, m),
-                                     delay_s=scenario.channel.delay, dt=scenario.dt)
+                                     delay_s=scenario.channel.forward, dt=scenario.dt,
+                                     delay_back_s=scenario.channel.back)
     return res
 
 

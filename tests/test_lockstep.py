@@ -27,7 +27,9 @@ def _cases() -> list[Case]:
         base = (("duration", DURATION), ("channel.delay", delay))
         for c in CONTROLLERS:
             out += [Case(name, c, base), Case(name, c, base + JITTER_LOSS)]
-    return out
+    # The paper's T1 != T2: each direction its own delay, also with jitter and loss.
+    split = (("duration", DURATION), ("channel.delay_forward", 0.05), ("channel.delay_back", 0.02))
+    return out + [Case("paper-2dof-random", "ismc", split), Case("paper-2dof-random", "ismc", split + JITTER_LOSS)]
 
 
 CASES = _cases()
@@ -43,6 +45,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[Case, lockst
 def test_the_matrix_covers_every_scenario_and_controller() -> None:
     assert {(c.scenario, c.controller) for c in CASES} == {(n, c) for n in builtin_names() for c in CONTROLLERS}
     assert any(c.load().channel.delay == 0 for c in CASES) and any(c.load().channel.loss > 0 for c in CASES)
+    assert any(c.load().channel.forward != c.load().channel.back for c in CASES)
 
 
 # The first case's set-up runs the whole matrix (156 s here, idle): on a host several times slower,

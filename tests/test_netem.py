@@ -154,8 +154,9 @@ def test_constant_delay_250ms(netem: Netem) -> None:
 
 def test_config_queryable(netem: Netem) -> None:
     proc, s = netem()
-    assert get(s) == (True, {"delay": 0.0, "jitter": 0.0, "loss": 0.0, "seed": 0})
-    expected = {"delay": 0.05, "jitter": 0.0, "loss": 0.0, "seed": 4}
+    assert get(s) == (True, {"delay": 0.0, "jitter": 0.0, "loss": 0.0, "seed": 0, "delay_forward": 0.0,
+                             "delay_back": 0.0})
+    expected = {"delay": 0.05, "jitter": 0.0, "loss": 0.0, "seed": 4, "delay_forward": 0.05, "delay_back": 0.05}
     assert get(s, '{"delay": 0.05, "seed": 4}') == (True, expected)
     s.put(K.netem_config, '{"jitter": 0.001}')
     assert wait_for(lambda: get(s)[1]["jitter"] == 0.001, 5.0)
@@ -164,6 +165,8 @@ def test_config_queryable(netem: Netem) -> None:
     for bad, field in [('{"delay": -1}', "delay"), ('{"delay": "x"}', "delay"), ('{"delay": true}', "delay"),
                        ('{"loss": 1.5}', "loss"), ('{"seed": 1.5}', "seed"), ('{"bogus": 1}', "bogus"),
                        ('{"delay": 0.1, "loss": -1}', "loss"), ("not json", "JSON"), ("[1]", "object"),
+                       ('{"delay_back": -1}', "delay_back"), ('{"delay_forward": "x"}', "delay_forward"),
+                       ('{"delay_back": 0.1, "loss": 2}', "loss"),
                        ('{"pace": 1}', "pace: only the lockstep clock")]:
         ok, body = get(s, bad)
         assert not ok and field in body["error"], (bad, body)
@@ -190,9 +193,10 @@ def test_config_queryable(netem: Netem) -> None:
 
 def test_lockstep_pace_is_a_setting_of_the_proxy(netem: Netem) -> None:
     proc, s = netem("--clock", "lockstep", "--pace", "0.5")  # no sites: it waits for them, and answers
-    assert get(s) == (True, {"delay": 0.0, "jitter": 0.0, "loss": 0.0, "seed": 0, "pace": 0.5})
-    assert get(s, '{"pace": 2, "delay": 0.1}') == (True, {"delay": 0.1, "jitter": 0.0, "loss": 0.0, "seed": 0,
-                                                           "pace": 2.0})
+    zero = {"delay": 0.0, "jitter": 0.0, "loss": 0.0, "seed": 0, "delay_forward": 0.0, "delay_back": 0.0}
+    assert get(s) == (True, {**zero, "pace": 0.5})
+    assert get(s, '{"pace": 2, "delay": 0.1}') == (True, {**zero, "delay": 0.1, "delay_forward": 0.1,
+                                                           "delay_back": 0.1, "pace": 2.0})
     for bad in ('{"pace": -1}', '{"pace": "fast"}', '{"pace": true}', '{"pace": 1, "delay": -1}'):
         ok, body = get(s, bad)
         assert not ok and ("pace" in body["error"] or "delay" in body["error"]), (bad, body)
@@ -214,4 +218,26 @@ def test_seeded_loss_drops_about_half(netem: Netem) -> None:
     counts = stats[-1]["master/state"]
     assert 140 <= n <= 260 and counts["released"] == n and counts["dropped"] == 400 - n, counts
     sub.undeclare()
+    stop_cleanly(proc)
+
+
+def test_each_direction_has_its_own_delay_set_at_start_and_at_run_time(netem: Netem) -> None:
+    proc, s = netem("--delay", "0.3", "--delay-back", "0.1")
+    assert get(s)[1] == {"delay": 0.3, "delay_forward": 0.3, "delay_back": 0.1, "jitter": 0.0,
+                                       "loss": 0.0, "seed": 0}
+    link_m = PayloadQueue(s, K.link_master_state, clock=time.time)
+    link_s = PayloadQueue(s, K.link_slave_state, clock=time.time)
+    time.sleep(0.2)  # let the link subscriptions reach the proxy
+    publish_at_1khz(s, 300, slave_every=1)
+    assert wait_for(lambda: len(link_m) == 300 and len(link_s) == 300, 5.0)
+    # Every message of each direction, in order, none before its own direction's delay.
+    got_m, got_s = link_m.drain(), link_s.drain()
+    assert [peek_header(p).seq for _, p in got_m] == [peek_header(p).seq for _, p in got_s] == list(range(300))
+    assert ages_ms(got_m).min() >= 300 and ages_ms(got_s).min() >= 100
+    # One direction on its own, then "delay" alone: both again (the directions' own values cleared).
+    assert get(s, '{"delay_forward": 0.05}')[1] == {
+        "delay": 0.3, "delay_forward": 0.05, "delay_back": 0.1, "jitter": 0.0, "loss": 0.0, "seed": 0}
+    assert get(s, '{"delay_back": null}')[1]["delay_back"] == 0.3
+    ok, body = get(s, '{"delay": 0.2}')
+    assert ok and (body["delay_forward"], body["delay_back"]) == (0.2, 0.2), body
     stop_cleanly(proc)

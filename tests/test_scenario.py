@@ -75,3 +75,29 @@ def test_nan_stops_the_run_naming_step_and_signal(tmp_path: Path) -> None:
     s = load("paper-1dof", {"dt": 0.01, "duration": 60.0, "slave.torque_limit": [1e300]})
     with pytest.raises(SimulationError, match=r"non-finite value in \w+ at step \d+ \(t = [\d.]+ s\)"):
         run(scenario=s)
+
+
+@pytest.mark.parametrize(("forward", "back"), [(0.05, 0.02), (0.0, 0.03)])
+def test_each_direction_has_its_own_delay(forward: float, back: float) -> None:
+    # channel.delay_forward is T1 (master -> slave), channel.delay_back T2 (slave -> master); each
+    # site acts on the other's message of exactly that many steps ago (seq = tick).
+    sc = load("paper-2dof-random", {"duration": 0.3, "channel.delay": 0.2, "channel.delay_forward": forward,
+                                    "channel.delay_back": back})
+    assert (sc.channel.forward, sc.channel.back) == (forward, back)
+    loop = build(sc)
+    lag_m, lag_s = set(), set()
+    for k in range(300):
+        m, s, _ = loop.step(k * sc.dt)
+        if k >= 200:
+            lag_m.add(m.seq - m.echo_seq)
+            lag_s.add(s.seq - s.echo_seq)
+    assert lag_s == {round(forward / sc.dt)} and lag_m == {round(back / sc.dt)}
+
+
+def test_channel_delay_sets_both_directions_unless_one_is_set_on_its_own() -> None:
+    both = load("paper-1dof", {"channel.delay": 0.3}).channel
+    assert (both.forward, both.back) == (0.3, 0.3)
+    one = load("paper-1dof", {"channel.delay": 0.3, "channel.delay_back": 0.1}).channel
+    assert (one.forward, one.back) == (0.3, 0.1)
+    with pytest.raises(ScenarioError, match=r"^channel\.delay_forward = -0\.1: must be >= 0$"):
+        load("paper-1dof", {"channel.delay_forward": -0.1})

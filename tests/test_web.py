@@ -357,12 +357,22 @@ def test_browser_drag_moves_master_and_slave(tmp_path: Path, artifacts: Path) ->
             # "stable" check waits for animation frames, which an idle viser page (rendering on
             # demand) in headless Chromium may not produce for a long time; the click itself is a
             # real mouse click at the button either way.
-            page.get_by_label("Delay (ms)").fill("120")
+            # Each direction its own delay (T1 != T2), then both the same again.
+            page.get_by_label("Delay master → slave (ms)").fill("120")
+            page.get_by_label("Delay slave → master (ms)").fill("60")
             page.wait_for_timeout(300)
             page.get_by_role("button", name="Apply network").click(force=True)
-            wait_for(lambda: netem_settings(session, keys)["delay"] == pytest.approx(0.12), 120.0,
-                     "the proxy to report delay 0.12 s", step=0.3)
-            page.wait_for_function("() => document.body.innerText.includes('netem now: delay 120 ms')")
+            wait_for(lambda: (netem_settings(session, keys)["delay_forward"],
+                              netem_settings(session, keys)["delay_back"]) == pytest.approx((0.12, 0.06)), 120.0,
+                     "the proxy to report 0.12 s master -> slave and 0.06 s back", step=0.3)
+            page.wait_for_function("() => document.body.innerText.includes("
+                                   "'netem now: delay 120 ms master → slave, 60 ms slave → master')")
+            page.get_by_label("Delay slave → master (ms)").fill("120")
+            page.wait_for_timeout(300)
+            page.get_by_role("button", name="Apply network").click(force=True)
+            wait_for(lambda: netem_settings(session, keys)["delay_back"] == pytest.approx(0.12), 120.0,
+                     "the proxy to report delay 0.12 s each way", step=0.3)
+            page.wait_for_function("() => document.body.innerText.includes('netem now: delay 120 ms,')")
             # A refused value: a message in the page, and the proxy unchanged.
             page.get_by_label("Loss (%)").fill("150")
             page.wait_for_timeout(300)

@@ -19,6 +19,7 @@ from teleop_lab.shared.factory import with_controller
 from teleop_lab.shared.scenario import Scenario
 from teleop_lab.web.bus import Bus
 from teleop_lab.web.record import WebRecorder
+from teleop_lab.web.status import format_netem
 
 PRESETS = ("off", "sine", "random", "step")
 OBSERVERS = ("super-twisting", "finite-difference")
@@ -110,9 +111,10 @@ class OperatorState:
 
 @dataclass(frozen=True)
 class NetemSettings:
-    delay_s: float
+    delay_s: float  # T1, master -> slave
     jitter_s: float
     loss: float
+    delay_back_s: float  # T2, slave -> master
 
 
 class Actions:
@@ -186,14 +188,22 @@ class Actions:
 
     # --- the network ----------------------------------------------------------------------------
 
-    def netem(self, delay_ms: float, jitter_ms: float, loss_pct: float) -> Notice:
-        """Ask the proxy to change delay, jitter and loss; the reply (or refusal) is the notice."""
-        for name, value, hi in (("delay", delay_ms, 5000.0), ("jitter", jitter_ms, 1000.0),
-                                ("loss", loss_pct, 100.0)):
+    def netem(self, delay_ms: float, jitter_ms: float, loss_pct: float, back_ms: float | None = None) -> Notice:
+        """Ask the proxy to change delay, jitter and loss; the reply (or refusal) is the notice.
+
+        ``delay_ms`` is the master -> slave delay ``T1``, and the slave -> master ``T2`` too unless
+        ``back_ms`` gives that one on its own.
+        """
+        back = delay_ms if back_ms is None else back_ms
+        for name, value, hi in (("delay", delay_ms, 5000.0), ("delay back", back, 5000.0),
+                                ("jitter", jitter_ms, 1000.0), ("loss", loss_pct, 100.0)):
             unit = "%" if name == "loss" else "ms"
             if not (math.isfinite(value) and 0.0 <= value <= hi):
                 return Notice(False, f"{name} {value:g} {unit}: must be in [0, {hi:g}] {unit}; nothing sent")
-        reply = self.bus.netem({"delay": delay_ms / 1e3, "jitter": jitter_ms / 1e3, "loss": loss_pct / 100.0})
+        change = {"delay": delay_ms / 1e3, "jitter": jitter_ms / 1e3, "loss": loss_pct / 100.0}
+        if back != delay_ms:  # else "delay" alone: the same both ways
+            change["delay_back"] = back / 1e3
+        reply = self.bus.netem(change)
         if not reply.ok:
             return Notice(False, reply.text)
         return Notice(True, f"netem now: {format_netem(reply.data)}")
@@ -214,7 +224,8 @@ class Actions:
             return None, reply.text
         d = reply.data
         try:
-            return NetemSettings(float(d["delay"]), float(d["jitter"]), float(d["loss"])), format_netem(d)
+            return NetemSettings(float(d.get("delay_forward", d["delay"])), float(d["jitter"]), float(d["loss"]),
+                                 float(d.get("delay_back", d["delay"]))), format_netem(d)
         except (KeyError, TypeError, ValueError):
             return None, f"unexpected reply {reply.text!r}"
 
@@ -298,18 +309,6 @@ class Actions:
         """
         ok, text = self.recorder.toggle()
         return Notice(ok, text)
-
-
-def format_netem(d: dict | None) -> str:
-    if not d:
-        return "?"
-    try:
-        pace = "" if "pace" not in d else (f", pace {float(d['pace']):g}× real time" if float(d["pace"]) > 0
-                                           else ", unpaced")
-        return (f"delay {float(d['delay']) * 1e3:g} ms, jitter {float(d['jitter']) * 1e3:g} ms, "
-                f"loss {float(d['loss']) * 100:g} %{pace}")
-    except (KeyError, TypeError, ValueError):
-        return str(d)
 
 
 def _fmt(v) -> str:  # noqa: ANN001 - any sequence of floats

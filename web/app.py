@@ -36,13 +36,13 @@ from teleop_lab.shared.transport.zenoh_cli import (
 )
 from teleop_lab.web import framing
 from teleop_lab.web import scene as sc
-from teleop_lab.web.actions import OBSERVERS, PRESETS, Actions, Notice, Task, format_netem
+from teleop_lab.web.actions import OBSERVERS, PRESETS, Actions, Notice, Task
 from teleop_lab.web.bus import Bus
 from teleop_lab.web.export import plots_csv, readout, view_png
 from teleop_lab.web.plots import LivePlot, PlotSpec
 from teleop_lab.web.record import WebRecorder
 from teleop_lab.web.replay import ReplayPanel
-from teleop_lab.web.status import controller_text, delays, network_label, running, status_markdown
+from teleop_lab.web.status import controller_text, delays, format_netem, network_label, running, status_markdown
 
 INTRO = """\
 **Bilateral teleoperation across a delayed network.**
@@ -70,8 +70,8 @@ hidden while the record plays.
 HOW = """\
 - **Input**: instead of the gizmo, a preset force on the master's hand: *sine* (the paper's
   Input 1), *random* band-limited with a seed (Input 2), *step*, or *off*. **Let go** = off.
-- **Network**: the proxy's one-way delay, jitter and loss (both directions). A refused value is
-  shown here and changes nothing.
+- **Network**: the proxy's delay each way (master → slave, slave → master: the paper's T1, T2),
+  jitter and loss (both directions). A refused value is shown here and changes nothing.
 - **Slave**: the wall (position along its normal, stiffness) and the velocity estimator.
 - **Run**: *Controller* picks the control law of both sites (*ismc*: the paper's; *ismc-fd*: the
   same fed by finite differences; *pd*, *wave*, *tdpa*: the classic delayed-teleoperation laws);
@@ -309,12 +309,15 @@ class WebApp:
         self.net_folder = g.add_folder("Network (netem proxy)", expand_by_default=True)
         with self.net_folder:
             ch = self.scenario.channel
-            self.net_delay = g.add_number("Delay (ms)", round(ch.delay * 1e3, 3), step=10.0)
+            # Each direction's own delay (the paper's T1, T2); equal values are sent as one "delay".
+            self.net_delay = g.add_number("Delay master → slave (ms)", round(ch.forward * 1e3, 3), step=10.0)
+            self.net_delay_back = g.add_number("Delay slave → master (ms)", round(ch.back * 1e3, 3), step=10.0)
             self.net_jitter = g.add_number("Jitter (ms)", round(ch.jitter * 1e3, 3), step=1.0)
             self.net_loss = g.add_number("Loss (%)", round(ch.loss * 100, 3), step=1.0)
             apply_net = g.add_button("Apply network")
             apply_net.on_click(lambda e: self._show(self.actions.netem(
-                float(self.net_delay.value), float(self.net_jitter.value), float(self.net_loss.value)), e.client))
+                float(self.net_delay.value), float(self.net_jitter.value), float(self.net_loss.value),
+                float(self.net_delay_back.value)), e.client))
             if self.clock == "lockstep":
                 self.net_pace = g.add_number("Pace (× real time, 0: unpaced)", 1.0, min=0.0, step=0.5)
                 apply_pace = g.add_button("Apply pace")
@@ -550,6 +553,7 @@ class WebApp:
             settings, text = self.actions.netem_settings()
             if settings is not None:
                 self.net_delay.value = round(settings.delay_s * 1e3, 3)
+                self.net_delay_back.value = round(settings.delay_back_s * 1e3, 3)
                 self.net_jitter.value = round(settings.jitter_s * 1e3, 3)
                 self.net_loss.value = round(settings.loss * 100, 3)
                 self.net_md.content = f"proxy settings: {text}"

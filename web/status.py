@@ -210,9 +210,7 @@ def status_markdown(bus: Bus, master: MasterState | None, slave: SlaveState | No
             s = netem[1].get(name) or {}
             lines.append(f"| proxy {name} | {s.get('window_released', '–')}/s | {s.get('dropped', '–')} | "
                          f"{s.get('held', '–')} held, {s.get('undecodable', 0)} bad |")
-        settings = netem[1].get("settings") or {}
-        lines += ["", f"proxy settings: delay {_num(settings, 'delay') * 1e3:g} ms, "
-                      f"jitter {_num(settings, 'jitter') * 1e3:g} ms, loss {_num(settings, 'loss') * 100:g} %"]
+        lines += ["", f"proxy settings: {format_netem(netem[1].get('settings'))}"]
     lines.append("")
 
     rows = []
@@ -238,3 +236,19 @@ def status_markdown(bus: Bus, master: MasterState | None, slave: SlaveState | No
                   "(a 1 kHz loop that overruns is late for that step: on the lockstep clock a step waits "
                   "instead, so there it means only a slow host)."]
     return "\n".join(lines)
+
+
+def format_netem(d: dict | None) -> str:
+    """The proxy's settings in a line: each direction's delay (one figure when they are equal), jitter,
+    loss and, on the lockstep clock, the pace; ``?`` without settings."""
+    if not d:
+        return "?"
+    try:
+        pace = "" if "pace" not in d else (f", pace {float(d['pace']):g}× real time" if float(d["pace"]) > 0
+                                           else ", unpaced")
+        forward, back = float(d.get("delay_forward", d["delay"])), float(d.get("delay_back", d["delay"]))
+        delay = (f"delay {forward * 1e3:g} ms" if forward == back else
+                 f"delay {forward * 1e3:g} ms master → slave, {back * 1e3:g} ms slave → master")
+        return f"{delay}, jitter {float(d['jitter']) * 1e3:g} ms, loss {float(d['loss']) * 100:g} %{pace}"
+    except (KeyError, TypeError, ValueError):
+        return str(d)

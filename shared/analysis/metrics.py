@@ -336,14 +336,17 @@ def position_drift(s: dict[str, np.ndarray], *, K_p: np.ndarray, delay_s: float,
 
 
 def compare(s: dict[str, np.ndarray], s0: dict[str, np.ndarray] | None, *, K_p: np.ndarray, kappa: np.ndarray,
-            delay_s: float, dt: float, settle_s: float = 1.0) -> dict[str, float]:
-    """The comparison metrics of one run (``s0``: its delay-free reference run, or None)."""
+            delay_s: float, dt: float, settle_s: float = 1.0, delay_back_s: float | None = None
+            ) -> dict[str, float]:
+    """The comparison metrics of one run (``s0``: its delay-free reference run, or None); ``delay_s``
+    is the master → slave delay ``T1`` the tracking is judged with, ``delay_back_s`` the slave → master
+    ``T2`` the reflected force had (None: ``delay_s``)."""
     t = s["t"]
     after = t >= t[0] + settle_s
     err = s["q_s"] - delayed(s["q_m"], int(round(delay_s / dt))) @ np.asarray(K_p).T
     E = channel_energy(s, dt)
     out = {"tracking_rmse": _rms(err[after]), **force_error(s, kappa, settle_s),
-           **force_transparency(s, kappa, delay_s=delay_s, dt=dt),
+           **force_transparency(s, kappa, delay_s=delay_s if delay_back_s is None else delay_back_s, dt=dt),
            "drift": position_drift(s, K_p=K_p, delay_s=delay_s, dt=dt),
            "energy_final": float(E[-1]), "energy_min": float(np.min(E)),
            "slave_velocity_max": float(np.max(np.abs(s["dq_s"])))}

@@ -98,7 +98,9 @@ def gains_of(scenario) -> list[LlewellynGains]:  # noqa: ANN001 - a shared.scena
 
 
 def report_dict(scenario) -> dict:  # noqa: ANN001
-    r = check(gains_of(scenario), scenario.llewellyn_band_hz, scenario.channel.delay)
+    # h12 h21 = −k_f k_p e^{−s(T1 + T2)}: eq. 39 sees only the round trip, so T1 ≠ T2 is judged as T = (T1 + T2) / 2.
+    c = scenario.channel
+    r = check(gains_of(scenario), scenario.llewellyn_band_hz, (c.forward + c.back) / 2)
     out = asdict(r)
     out["t_max_s"] = None if math.isinf(r.t_max_s) else round(r.t_max_s, 6)
     return out

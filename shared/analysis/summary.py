@@ -23,13 +23,14 @@ def run_metrics(scenario: Scenario, series: dict[str, np.ndarray],
     n = series["q_m"].shape[1] if series["q_m"].ndim == 2 else 1
     cpr = scenario.encoder.counts_per_rev
     band = BAND_COUNTS * (2.0 * np.pi / cpr) / scenario.dt if cpr else None  # no encoder: no quantum to state it in
-    m = metrics.compute(series, K_p=matrix(scenario.slave.K_p, n, "slave.K_p"), delay_s=scenario.channel.delay,
+    m = metrics.compute(series, K_p=matrix(scenario.slave.K_p, n, "slave.K_p"), delay_s=scenario.channel.forward,
                         dt=scenario.dt, velocity_band=band)
     m["observer_band"] = band
     if realtime_factor is not None:
         m["realtime_factor"] = realtime_factor
     m["llewellyn"] = {k: v for k, v in stability.report_dict(scenario).items() if k in ("band_hz", "holds", "t_max_s")}
-    m["delay_s"] = scenario.channel.delay
+    # The master -> slave delay T1 the tracking was judged with, and the slave -> master T2.
+    m["delay_s"], m["delay_back_s"] = scenario.channel.forward, scenario.channel.back
     m["steps"] = len(series["t"])
     return m
 

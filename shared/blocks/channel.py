@@ -60,6 +60,19 @@ def direction(params: ChannelParams, stream: str) -> ChannelParams:
     return replace(params, seed=stream_seed(params.seed, stream))
 
 
+def directions(params: ChannelParams, forward: float | None = None, back: float | None = None
+               ) -> tuple[ChannelParams, ChannelParams]:
+    """Both directions' settings, ``(down, up)``: :func:`direction` of each, ``down`` delayed by
+    ``T1 = forward`` and ``up`` by ``T2 = back`` (None: ``params.delay``, the same both ways).
+
+    Raises:
+        ValueError: naming ``delay`` for a negative or non-finite ``forward`` or ``back``.
+    """
+    down, up = direction(params, "down"), direction(params, "up")
+    return (down if forward is None else replace(down, delay=forward),
+            up if back is None else replace(up, delay=back))
+
+
 @dataclass
 class ChannelCounts:
     """What the delay line has done since it was made."""

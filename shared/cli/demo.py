@@ -96,8 +96,10 @@ def summarize(payloads: list[tuple[float, bytes]], stats: live.StatsRecorder, t_
             "loop": {s: live.loop_summary(w, skip=0) for s, w in loops.items()}}
 
 
-def print_summary(s: dict, scenario: str, delay: float, seconds: float) -> None:
-    say("demo", f"summary: {seconds:.1f} s of {scenario}, netem delay {delay * 1e3:.0f} ms")
+def print_summary(s: dict, scenario: str, delay: float, seconds: float, back: float | None = None) -> None:
+    each = (f"netem delay {delay * 1e3:.0f} ms" if back is None or back == delay else
+            f"netem delay {delay * 1e3:.0f} ms master->slave, {back * 1e3:.0f} ms slave->master")
+    say("demo", f"summary: {seconds:.1f} s of {scenario}, {each}")
     for d, label in (("master/state", "master->slave"), ("slave/state", "slave->master")):
         a = s["delay_ms"][d]
         say("demo", f"  delay {label}: p50 {a.get('p50_ms', float('nan')):.2f} ms, "
@@ -116,6 +118,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     ap = plain_parser("teleop demo", __doc__.splitlines()[0])
     ap.add_argument("--scenario", default="paper-2dof-sine", help="built-in name or TOML (default: %(default)s)")
     ap.add_argument("--delay", type=float, help="one-way delay in s (default: the scenario's)")
+    ap.add_argument("--delay-forward", type=float, metavar="T1",
+                    help="master -> slave delay in s, instead of --delay for that direction")
+    ap.add_argument("--delay-back", type=float, metavar="T2",
+                    help="slave -> master delay in s, instead of --delay for that direction")
     ap.add_argument("--duration", type=float, help="stop after S seconds and print a summary")
     ap.add_argument("--headless", action="store_true", help="no web UI")
     ap.add_argument("--router-port", type=int, default=None, metavar="PORT",
@@ -170,6 +176,8 @@ def check_args(args: argparse.Namespace) -> tuple[Scenario, list[str]]:
         problems.append(f"--record and --summary-json are the same file ({args.record})")
     try:
         scenario = load(args.scenario, {k: v for k, v in (("channel.delay", args.delay),
+                                                          ("channel.delay_forward", args.delay_forward),
+                                                          ("channel.delay_back", args.delay_back),
                                                           ("duration", args.duration)) if v is not None})
     except ScenarioError as exc:
         if not problems:
@@ -208,17 +216,19 @@ def main(argv: list[str] | None = None) -> int:
     try:
         sup.start("router", ["--listen", endpoint])
         conn = ["-e", endpoint]
+        c = scenario.channel
+        split = ["--delay", repr(delay), "--delay-forward", repr(c.forward), "--delay-back", repr(c.back)]
         if args.lockstep:
             c = scenario.channel
             clock = ["--clock", "lockstep"]
-            sup.start("netem", [*conn, *clock, "--delay", repr(delay), "--jitter", repr(c.jitter),
+            sup.start("netem", [*conn, *clock, *split, "--jitter", repr(c.jitter),
                                              "--loss", repr(c.loss), "--seed", str(scenario.seed), "--dt",
                                              repr(scenario.dt), "--pace", repr(args.pace), "--wait-for", "demo",
                                              *(["--wait-for", "record"] if args.record else []),
                                              *(["--duration", repr(args.duration)] if args.duration else [])])
         else:
             clock = []
-            sup.start("netem", [*conn, "--delay", str(delay)])
+            sup.start("netem", [*conn, *split])
         for name in ("slave", "master"):
             sup.start(name, [*conn, *clock, "--scenario", args.scenario])
         if args.record:
@@ -259,7 +269,6 @@ def run(args: argparse.Namespace, scenario: Scenario, session: zenoh.Session, su
     Returns 0 (duration done), 1 (the supervisor gave up on a service, or the services did not
     come up), None (stopped).
     """
-    delay = scenario.channel.delay
     keys, stats = Keys(), live.StatsRecorder()
     newest = session.declare_subscriber(keys.slave_state, zenoh.handlers.RingChannel(1))
     subs = [newest, session.declare_subscriber(keys.all_stats, stats)]
@@ -302,7 +311,7 @@ def run(args: argparse.Namespace, scenario: Scenario, session: zenoh.Session, su
             for sub in subs:
                 sub.undeclare()
             summary = summarize(kept, stats, t0)
-            print_summary(summary, args.scenario, delay, time.time() - t0)
+            print_summary(summary, args.scenario, scenario.channel.forward, time.time() - t0, scenario.channel.back)
             if args.summary_json:
                 with open(args.summary_json, "w") as f:
                     json.dump(summary, f, indent=2)

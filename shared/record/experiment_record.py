@@ -51,7 +51,8 @@ def scenario_metadata(writer: RecordWriter, scenario: Any) -> None:
     writer.metadata("scenario", {"name": scenario.name, "json": json.dumps(data)})
     writer.metadata("parameters", flatten(data))
     writer.metadata("controller", {"slave": str(scenario.controller), "observer": str(scenario.observer.kind)})
-    writer.metadata("channel", {"delay_s": scenario.channel.delay, "source": "scenario",
+    writer.metadata("channel", {"delay_s": scenario.channel.forward, "delay_back_s": scenario.channel.back,
+                                "source": "scenario",
                                 "note": "for evaluation only: the controllers never read it"})
 
 

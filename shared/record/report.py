@@ -114,7 +114,7 @@ def _experiment_report(rec: Record) -> tuple[dict[str, Any], dict[str, np.ndarra
     # The experiment's own function: the same keys, in the same order, as its metrics.json.
     m = run_metrics(scenario, series, rec.meta("experiment", "realtime_factor"))
     # The wall setting tells the figures whether a flat contact force means "no wall" (sensor noise only).
-    fig = {"title": scenario.name, "delay_s": scenario.channel.delay, "dt": scenario.dt,
+    fig = {"title": scenario.name, "delay_s": scenario.channel.forward, "dt": scenario.dt,
            "wall": bool(scenario.wall.enabled)}
     return m, series, fig
 

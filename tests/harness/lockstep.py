@@ -42,7 +42,8 @@ class Case:
 def netem_args(sc: Scenario) -> list[str]:
     """The proxy's flags for a scenario's channel, seed, period and duration, in lockstep."""
     c = sc.channel
-    return ["--clock", "lockstep", "--delay", repr(c.delay), "--jitter", repr(c.jitter), "--loss", repr(c.loss),
+    return ["--clock", "lockstep", "--delay", repr(c.delay), "--delay-forward", repr(c.forward),
+            "--delay-back", repr(c.back), "--jitter", repr(c.jitter), "--loss", repr(c.loss),
             "--seed", str(sc.seed), "--dt", repr(sc.dt), "--duration", repr(sc.duration)]
 
 
