@@ -22,7 +22,7 @@ from dataclasses import asdict
 
 import zenoh
 
-from teleop_lab.shared.blocks.channel import ChannelParams, DelayLine
+from teleop_lab.shared.blocks.channel import ChannelParams, DelayLine, DelayProfile
 from teleop_lab.shared.codec import DecodeError, peek_header
 from teleop_lab.shared.transport.keys import Keys
 from teleop_lab.shared.transport.lockstep import RESEND_S, TIMEOUT_S, Inbox, Step, encode_step, step_publisher
@@ -46,9 +46,12 @@ def check_pace(pace: float) -> float:
 class LockstepDirection:
     """One direction's delay line on simulated time; settings change between steps only."""
 
-    def __init__(self, session: zenoh.Session, dst: str, params: ChannelParams) -> None:
-        self.line: DelayLine[bytes] = DelayLine(params)
+    def __init__(self, session: zenoh.Session, dst: str, params: ChannelParams,
+                 profile: DelayProfile | None = None) -> None:
+        # A profile given at start runs on the run's own time, from step 0 (as the experiment's).
+        self.line: DelayLine[bytes] = DelayLine(params, profile, 0.0)
         self._pending: ChannelParams | None = None
+        self._pending_profile: tuple[DelayProfile | None] | None = None
         self._lock = threading.Lock()  # pending settings and the stats samples (the stats thread reads)
         self._holds: list[float] = []
         self._pub = declare_control_publisher(session, dst, block=True)
@@ -57,11 +60,18 @@ class LockstepDirection:
         with self._lock:
             self._pending = params  # applied at the next step: a step sees one set of settings
 
-    def begin_step(self) -> None:
+    def set_profile(self, profile: DelayProfile | None) -> None:
+        with self._lock:
+            self._pending_profile = (profile,)  # from the next step on, its time counted from that step
+
+    def begin_step(self, t: float) -> None:
         with self._lock:
             if self._pending is not None:
                 self.line.configure(**asdict(self._pending))
                 self._pending = None
+            if self._pending_profile is not None:
+                self.line.set_profile(self._pending_profile[0], t)
+                self._pending_profile = None
 
     def push(self, t: float, payload: bytes) -> None:
         self.line.push(t, payload)
@@ -176,11 +186,11 @@ class ProxyClock:
             if stop.is_set():
                 return
             t = k * self.dt
-            self.down.begin_step()
-            self.up.begin_step()
+            self.down.begin_step(t)
+            self.up.begin_step(t)
             m_step = self._send("master", k, self.up.release(t))
             # A positive delay: nothing the master sends at k is due at k, so the slave need not wait.
-            parallel = self.down.line.params.delay > 0.0
+            parallel = not self.down.line.due_at_once(t)
             s_step = self._send("slave", k, self.down.release(t)) if parallel else None
             if (m := self._await("master", k, m_step, stop)) is None:
                 return

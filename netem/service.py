@@ -33,7 +33,14 @@ from dataclasses import asdict, replace
 import zenoh
 
 from teleop_lab.netem.lockstep import LockstepDirection, ProxyClock, check_pace
-from teleop_lab.shared.blocks.channel import ChannelParams, DelayLine, directions
+from teleop_lab.shared.blocks.channel import (
+    ChannelParams,
+    DelayLine,
+    DelayProfile,
+    directions,
+    profile_from_dict,
+    read_trace,
+)
 from teleop_lab.shared.codec import DecodeError, DropCounter, Header, peek_header
 from teleop_lab.shared.config import parse_object
 from teleop_lab.shared.scenario_flags import PlainHelpFormatter
@@ -94,8 +101,10 @@ def apply_settings(changes: dict, current: ChannelParams) -> ChannelParams:
 class Direction:
     """One stream through the proxy: subscriber -> DelayLine -> release thread -> publisher."""
 
-    def __init__(self, session: zenoh.Session, src: str, dst: str, params: ChannelParams) -> None:
-        self.src, self.line = src, DelayLine(params)
+    def __init__(self, session: zenoh.Session, src: str, dst: str, params: ChannelParams,
+                 profile: DelayProfile | None = None) -> None:
+        # A profile's time runs from when it is set: here the proxy's start.
+        self.src, self.line = src, DelayLine(params, profile, time.monotonic())
         self._cond = threading.Condition()
         self._stats_lock = threading.Lock()
         self._holds: list[float] = []
@@ -146,6 +155,10 @@ class Direction:
         with self._cond:
             self.line.configure(**asdict(params))
             self._cond.notify()  # the next release time may have changed
+
+    def set_profile(self, profile: DelayProfile | None) -> None:
+        with self._cond:
+            self.line.set_profile(profile, time.monotonic())  # its time from now
 
     def run(self, stop: threading.Event) -> None:
         """Release thread: sleep until the oldest item is due (no spinning), then publish."""
@@ -213,20 +226,24 @@ class Netem:
     """The proxy: two directions sharing one set of settings."""
 
     def __init__(self, session: zenoh.Session, prefix: str, params: ChannelParams, clock: str = "realtime",
-                 split: dict[str, float | None] | None = None) -> None:
+                 split: dict[str, float | None] | None = None, profile: DelayProfile | None = None) -> None:
         self.keys, self.params, self._lock = Keys(prefix), params, threading.Lock()
         #: Each direction's own delay (``SPLIT``), None where it is ``params.delay``.
         self.split = apply_split(split or {}, dict.fromkeys(SPLIT))
+        #: The delay profile that replaces ``delay`` in the directions without their own.
+        self.profile = profile
+        self._profiles = self._direction_profiles(self.split, profile)
         k = self.keys
         down, up = directions(params, self.split["delay_forward"], self.split["delay_back"])
+        pd, pu = self._profiles["master/state"], self._profiles["slave/state"]
         self.dirs: dict[str, Direction | LockstepDirection]
         if clock == "lockstep":
-            self.dirs = {"master/state": LockstepDirection(session, k.link_master_state, down),
-                         "slave/state": LockstepDirection(session, k.link_slave_state, up)}
+            self.dirs = {"master/state": LockstepDirection(session, k.link_master_state, down, pd),
+                         "slave/state": LockstepDirection(session, k.link_slave_state, up, pu)}
         else:
             self.dirs = {
-                "master/state": Direction(session, k.master_state, k.link_master_state, down),
-                "slave/state": Direction(session, k.slave_state, k.link_slave_state, up),
+                "master/state": Direction(session, k.master_state, k.link_master_state, down, pd),
+                "slave/state": Direction(session, k.slave_state, k.link_slave_state, up, pu),
             }
         self.clock: ProxyClock | None = None
         # BLOCK: the stats carry the seqs that reached the proxy and those it dropped (as a site's do).
@@ -235,27 +252,51 @@ class Netem:
         self._put_sub = session.declare_subscriber(k.netem_config, self._on_put)
         self._queryable = session.declare_queryable(k.netem_config, self._on_query)
 
+    @staticmethod
+    def _direction_profiles(split: dict[str, float | None], profile: DelayProfile | None
+                            ) -> dict[str, DelayProfile | None]:
+        # A direction with its own delay keeps it; the others follow the profile.
+        return {"master/state": profile if split["delay_forward"] is None else None,
+                "slave/state": profile if split["delay_back"] is None else None}
+
     def settings(self) -> dict:
         """The channel's settings, and the lockstep clock's ``pace`` when the proxy owns that clock."""
         down, up = directions(self.params, self.split["delay_forward"], self.split["delay_back"])
         return {**asdict(self.params), "delay_forward": down.delay, "delay_back": up.delay,
+                # The profile, and which directions follow it (forward: master -> slave; back: slave -> master).
+                "profile": None if self.profile is None else {
+                    **self.profile.as_dict(), "directions": [d for d, name in (("forward", "master/state"),
+                                                                               ("back", "slave/state"))
+                                                             if self._profiles[name] is not None]},
                 **({"pace": self.clock.pace} if self.clock is not None else {})}
 
     def update(self, text: str | bytes) -> ChannelParams:
         """Validate and apply settings JSON to both directions at once; ValueError changes nothing."""
         with self._lock:
-            changes = parse_object(text, (*SETTINGS, *SPLIT, "pace"), "config")
+            changes = parse_object(text, (*SETTINGS, *SPLIT, "pace", "profile"), "config")
             pace = changes.pop("pace", None)
             if pace is not None:
                 if self.clock is None:
                     raise ValueError("config.pace: only the lockstep clock has a pace (this proxy runs on real time)")
                 pace = check_pace(pace)
+            profile, restart = self.profile, "profile" in changes
+            if restart:
+                # Points or a sine: a trace file is read only at start (--profile-trace), never on a
+                # remote's word (its errors would quote the file).
+                given = changes.pop("profile")
+                if isinstance(given, dict):  # a get's reply sent back: which directions follow it is ours to say
+                    given = {k: v for k, v in given.items() if k != "directions"}
+                profile = None if given is None else profile_from_dict(given)
             split = apply_split(changes, self.split)
             new = apply_settings({k: v for k, v in changes.items() if k not in SPLIT}, self.params)
             down, up = directions(new, split["delay_forward"], split["delay_back"])
+            profiles = self._direction_profiles(split, profile)
             self.dirs["master/state"].configure(down)
             self.dirs["slave/state"].configure(up)
-            self.params, self.split = new, split
+            for name, p in profiles.items():
+                if restart or p is not self._profiles[name]:
+                    self.dirs[name].set_profile(p)  # its time from now; other updates leave it running
+            self.params, self.split, self.profile, self._profiles = new, split, profile, profiles
             if pace is not None:
                 self.clock.set_pace(pace)
         log.info("settings %s", json.dumps(self.settings()))
@@ -313,6 +354,20 @@ def _env_split(key: str) -> float | None:
         return float(value)
     except ValueError:
         raise ValueError(f"{name}={value!r} is not a number of seconds") from None
+
+
+def _profile_of(args: argparse.Namespace) -> DelayProfile | None:
+    """``--profile`` or ``--profile-trace`` (not both), or None; ValueError naming the flag."""
+    if args.profile is not None and args.profile_trace is not None:
+        raise ValueError("--profile and --profile-trace: give one of them")
+    if args.profile_trace is not None:
+        return read_trace(args.profile_trace)
+    if args.profile is None:
+        return None
+    try:
+        return profile_from_dict(json.loads(args.profile))
+    except ValueError as exc:
+        raise ValueError(f"--profile {args.profile!r}: {exc}") from None
 
 
 def _pace_of(args: argparse.Namespace) -> float:
@@ -378,6 +433,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--delay-back", type=float, default=None, metavar="T2",
                         help="slave -> master delay in s, instead of --delay for that direction "
                              "(env TELEOP_DELAY_BACK)")
+    parser.add_argument("--profile", default=None, metavar="JSON",
+                        help='a delay that changes in time, replacing --delay in the directions without their '
+                             'own: {"kind": "points", "points": [[t, delay], ...], "linear": true} (false: '
+                             'steps) or {"kind": "sine", "amplitude": A, "frequency_hz": f} about --delay')
+    parser.add_argument("--profile-trace", default=None, metavar="CSV",
+                        help="a trace of measured one-way delays to replay instead: rows of t, delay (s), "
+                             "each held until the next")
     parser.add_argument("--jitter", type=float, default=0.0, help="extra uniform delay in [0, jitter] s")
     parser.add_argument("--loss", type=float, default=0.0, help="drop probability in [0, 1]")
     parser.add_argument("--seed", type=int, default=None,
@@ -410,6 +472,7 @@ def main(argv: list[str] | None = None) -> int:
         params = ChannelParams(delay=delay, jitter=args.jitter, loss=args.loss, seed=seed)
         split = {key: _env_split(key) if getattr(args, key) is None else getattr(args, key) for key in SPLIT}
         split = apply_split(split, dict.fromkeys(SPLIT))
+        profile = _profile_of(args)
         conf = config_from_args(args)
         clock = clock_from(args)
         if not (args.dt > 0 and math.isfinite(args.dt)):
@@ -426,7 +489,7 @@ def main(argv: list[str] | None = None) -> int:
     install_stop_handlers(stop)
     init_zenoh_log("error")
     with zenoh.open(conf) as session:
-        netem = Netem(session, args.prefix, params, clock, split)
+        netem = Netem(session, args.prefix, params, clock, split, profile)
         if clock == "lockstep":
             steps = None if args.duration is None else int(round(args.duration / args.dt))
             netem.clock = ProxyClock(session, netem.keys, netem.dirs["master/state"], netem.dirs["slave/state"],

@@ -16,6 +16,7 @@ import numpy as np
 
 from teleop_lab.shared import robots
 from teleop_lab.shared.blocks import pd_controller, tdpa_controller, wave_controller
+from teleop_lab.shared.blocks.channel import DelayProfile, read_trace
 from teleop_lab.shared.blocks.ismc import IsmcMaster, IsmcSlave
 from teleop_lab.shared.blocks.law import MasterLaw, SlaveLaw
 from teleop_lab.shared.blocks.master_controller import MasterImpedanceParams
@@ -203,6 +204,29 @@ def make_slave_law(scenario: Scenario, nominal: Robot) -> SlaveLaw:
     if kind == "tdpa":
         return tdpa_controller.TDPASlave(nominal, tdpa_params(scenario, nominal, n, "slave"), dt)
     raise ScenarioError("controller", kind, f"must be one of {', '.join(CONTROLLERS)}")
+
+
+def delay_profile(scenario: Scenario) -> DelayProfile | None:
+    """The channel's delay profile (``channel.profile``), None for a constant delay.
+
+    Raises:
+        ScenarioError: naming ``channel.profile`` and what is wrong (a trace file that cannot be read too).
+    """
+    p = scenario.channel.profile
+    try:
+        if p.kind == "constant":
+            return None
+        if p.kind == "sine":
+            return DelayProfile("sine", amplitude=p.amplitude, frequency_hz=p.frequency_hz)
+        if p.kind == "trace":
+            if not p.file:
+                raise ValueError("profile.file: a trace needs its file")
+            base = Path(scenario.source).parent if scenario.source else Path.cwd()
+            return read_trace(base / p.file)
+        return DelayProfile("points", tuple(t for t, _ in p.points), tuple(d for _, d in p.points),
+                            linear=p.kind == "ramps")
+    except ValueError as exc:
+        raise ScenarioError("channel.profile", dataclasses.asdict(p), str(exc)) from None
 
 
 def force_scale(scenario: Scenario, task_dim: int) -> np.ndarray:

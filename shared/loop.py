@@ -10,6 +10,7 @@ import time
 from dataclasses import dataclass
 
 from teleop_lab.shared.blocks.channel import ChannelParams, DelayLine, directions
+from teleop_lab.shared.factory import delay_profile
 from teleop_lab.shared.messages import MasterState, SlaveState, SlaveTruth
 from teleop_lab.shared.scenario import Scenario, ScenarioError, load
 from teleop_lab.shared.site_step import master_tick, slave_act, slave_sense
@@ -55,7 +56,10 @@ def build(scenario: Scenario) -> Teleop:
     params = ChannelParams(c.delay, c.jitter, c.loss, scenario.seed)
     # T1 on the master's messages, T2 on the slave's (each direction draws from its own stream).
     down_params, up_params = directions(params, c.forward, c.back)
-    down, up = DelayLine[MasterState](down_params), DelayLine[SlaveState](up_params)
+    # A delay profile replaces channel.delay, in the directions without their own delay.
+    profile = delay_profile(scenario)
+    down = DelayLine[MasterState](down_params, profile if c.delay_forward is None else None)
+    up = DelayLine[SlaveState](up_params, profile if c.delay_back is None else None)
     return Teleop(master, slave, down, up)
 
 

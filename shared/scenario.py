@@ -230,6 +230,30 @@ class TDPAConfig:
 
 
 @dataclass(frozen=True)
+class DelayProfileConfig:
+    """A delay that changes in time, ``T(t)`` from the run's start, replacing ``channel.delay`` (a
+    direction with its own ``delay_forward`` / ``delay_back`` keeps it). Order is kept as ever: a
+    falling delay never lets a later message overtake an earlier one. Jitter and loss come on top.
+
+    Attributes:
+        kind: ``constant`` (no profile), ``steps`` (each of ``points`` held until the next), ``ramps``
+            (linear between ``points``), ``sine`` (``channel.delay + amplitude sin(2π frequency_hz t)``,
+            never below 0), ``trace`` (a replayed file of measured one-way delays: ``file``, rows of
+            ``t, delay`` in s, each held until the next; relative to the scenario file).
+        points: ``[[t, delay], ...]`` in s, ``t`` increasing; before the first and after the last the
+            nearest point's delay holds.
+        amplitude, frequency_hz: The sine's (s, Hz).
+        file: The trace's CSV file.
+    """
+
+    kind: Literal["constant", "steps", "ramps", "sine", "trace"] = "constant"
+    points: tuple[tuple[NonNeg, NonNeg], ...] = ()
+    amplitude: NonNeg = 0.0
+    frequency_hz: NonNeg = 0.0
+    file: str = ""
+
+
+@dataclass(frozen=True)
 class ChannelConfig:
     """The network between the sites (the paper's ``T1`` master → slave, ``T2`` slave → master).
 
@@ -239,6 +263,7 @@ class ChannelConfig:
         delay_back: ``T2``, slave → master (s); left out: ``delay``.
         jitter: Extra delay drawn uniformly from ``[0, jitter]`` s per message, both directions.
         loss: Probability that a message is dropped, both directions.
+        profile: A delay that changes in time instead of ``delay`` (:class:`DelayProfileConfig`).
     """
 
     delay: NonNeg = 0.0
@@ -246,6 +271,7 @@ class ChannelConfig:
     delay_back: NonNeg | None = None
     jitter: NonNeg = 0.0
     loss: Annotated[float, Check(ge=0.0, le=1.0)] = 0.0
+    profile: DelayProfileConfig = DelayProfileConfig()
 
     @property
     def forward(self) -> float:

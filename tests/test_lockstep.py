@@ -29,7 +29,15 @@ def _cases() -> list[Case]:
             out += [Case(name, c, base), Case(name, c, base + JITTER_LOSS)]
     # The paper's T1 != T2: each direction its own delay, also with jitter and loss.
     split = (("duration", DURATION), ("channel.delay_forward", 0.05), ("channel.delay_back", 0.02))
-    return out + [Case("paper-2dof-random", "ismc", split), Case("paper-2dof-random", "ismc", split + JITTER_LOSS)]
+    # A delay that changes in time: a ramp that rises and falls (a falling delay queues messages),
+    # and a sine about 30 ms on the slave's messages only, jitter and loss on top.
+    ramps = (("duration", DURATION), ("channel.delay", 0.03), ("channel.profile.kind", "ramps"),
+             ("channel.profile.points", ((0.0, 0.01), (0.2, 0.06), (0.3, 0.005))))
+    sine = (("duration", DURATION), ("channel.delay", 0.03), ("channel.delay_forward", 0.02),
+            ("channel.profile.kind", "sine"), ("channel.profile.amplitude", 0.02),
+            ("channel.profile.frequency_hz", 5.0))
+    return out + [Case("paper-2dof-random", "ismc", split), Case("paper-2dof-random", "ismc", split + JITTER_LOSS),
+                  Case("paper-2dof-random", "ismc", ramps), Case("paper-2dof-random", "wave", sine + JITTER_LOSS)]
 
 
 CASES = _cases()
@@ -46,6 +54,7 @@ def test_the_matrix_covers_every_scenario_and_controller() -> None:
     assert {(c.scenario, c.controller) for c in CASES} == {(n, c) for n in builtin_names() for c in CONTROLLERS}
     assert any(c.load().channel.delay == 0 for c in CASES) and any(c.load().channel.loss > 0 for c in CASES)
     assert any(c.load().channel.forward != c.load().channel.back for c in CASES)
+    assert {c.load().channel.profile.kind for c in CASES} == {"constant", "ramps", "sine"}
 
 
 # The first case's set-up runs the whole matrix (156 s here, idle): on a host several times slower,

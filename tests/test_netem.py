@@ -155,8 +155,9 @@ def test_constant_delay_250ms(netem: Netem) -> None:
 def test_config_queryable(netem: Netem) -> None:
     proc, s = netem()
     assert get(s) == (True, {"delay": 0.0, "jitter": 0.0, "loss": 0.0, "seed": 0, "delay_forward": 0.0,
-                             "delay_back": 0.0})
-    expected = {"delay": 0.05, "jitter": 0.0, "loss": 0.0, "seed": 4, "delay_forward": 0.05, "delay_back": 0.05}
+                             "delay_back": 0.0, "profile": None})
+    expected = {"delay": 0.05, "jitter": 0.0, "loss": 0.0, "seed": 4, "delay_forward": 0.05, "delay_back": 0.05,
+                "profile": None}
     assert get(s, '{"delay": 0.05, "seed": 4}') == (True, expected)
     s.put(K.netem_config, '{"jitter": 0.001}')
     assert wait_for(lambda: get(s)[1]["jitter"] == 0.001, 5.0)
@@ -193,7 +194,8 @@ def test_config_queryable(netem: Netem) -> None:
 
 def test_lockstep_pace_is_a_setting_of_the_proxy(netem: Netem) -> None:
     proc, s = netem("--clock", "lockstep", "--pace", "0.5")  # no sites: it waits for them, and answers
-    zero = {"delay": 0.0, "jitter": 0.0, "loss": 0.0, "seed": 0, "delay_forward": 0.0, "delay_back": 0.0}
+    zero = {"delay": 0.0, "jitter": 0.0, "loss": 0.0, "seed": 0, "delay_forward": 0.0, "delay_back": 0.0,
+            "profile": None}
     assert get(s) == (True, {**zero, "pace": 0.5})
     assert get(s, '{"pace": 2, "delay": 0.1}') == (True, {**zero, "delay": 0.1, "delay_forward": 0.1,
                                                            "delay_back": 0.1, "pace": 2.0})
@@ -224,7 +226,7 @@ def test_seeded_loss_drops_about_half(netem: Netem) -> None:
 def test_each_direction_has_its_own_delay_set_at_start_and_at_run_time(netem: Netem) -> None:
     proc, s = netem("--delay", "0.3", "--delay-back", "0.1")
     assert get(s)[1] == {"delay": 0.3, "delay_forward": 0.3, "delay_back": 0.1, "jitter": 0.0,
-                                       "loss": 0.0, "seed": 0}
+                         "loss": 0.0, "seed": 0, "profile": None}
     link_m = PayloadQueue(s, K.link_master_state, clock=time.time)
     link_s = PayloadQueue(s, K.link_slave_state, clock=time.time)
     time.sleep(0.2)  # let the link subscriptions reach the proxy
@@ -236,8 +238,41 @@ def test_each_direction_has_its_own_delay_set_at_start_and_at_run_time(netem: Ne
     assert ages_ms(got_m).min() >= 300 and ages_ms(got_s).min() >= 100
     # One direction on its own, then "delay" alone: both again (the directions' own values cleared).
     assert get(s, '{"delay_forward": 0.05}')[1] == {
-        "delay": 0.3, "delay_forward": 0.05, "delay_back": 0.1, "jitter": 0.0, "loss": 0.0, "seed": 0}
+        "delay": 0.3, "delay_forward": 0.05, "delay_back": 0.1, "jitter": 0.0, "loss": 0.0, "seed": 0, "profile": None}
     assert get(s, '{"delay_back": null}')[1]["delay_back"] == 0.3
     ok, body = get(s, '{"delay": 0.2}')
     assert ok and (body["delay_forward"], body["delay_back"]) == (0.2, 0.2), body
     stop_cleanly(proc)
+
+
+def test_a_delay_profile_from_the_command_line_and_at_run_time(netem: Netem, tmp_path: Path) -> None:
+    steps = {"kind": "points", "points": [[0.0, 0.2], [3600.0, 0.01]], "linear": False}
+    proc, s = netem("--delay", "0.05", "--delay-forward", "0.05", "--profile", json.dumps(steps))
+    ok, got = get(s)
+    # The profile replaces delay where a direction has no delay of its own: here slave -> master only.
+    assert ok and got["profile"] == {**steps, "directions": ["back"]} and got["delay_forward"] == 0.05, got
+    link_m = PayloadQueue(s, K.link_master_state, clock=time.time)
+    link_s = PayloadQueue(s, K.link_slave_state, clock=time.time)
+    time.sleep(0.2)
+    publish_at_1khz(s, 200, slave_every=1)
+    assert wait_for(lambda: len(link_m) == 200 and len(link_s) == 200, 5.0)
+    got_m, got_s = link_m.drain(), link_s.drain()
+    assert [peek_header(p).seq for _, p in got_s] == list(range(200))
+    assert ages_ms(got_m).min() >= 50 and ages_ms(got_s).min() >= 200  # the first hour of the profile: 200 ms
+    # At run time: a sine about delay, then none; what a get replied is accepted back as it is.
+    sine = {"kind": "sine", "amplitude": 0.02, "frequency_hz": 1.0}
+    ok, got = get(s, json.dumps({"profile": sine, "delay_forward": None}))
+    assert ok and got["profile"] == {**sine, "directions": ["forward", "back"]}, got
+    assert get(s, json.dumps({"profile": got["profile"]}))[0]
+    for bad, field in [({"kind": "walk"}, "profile.kind"), ({"kind": "sine", "amplitude": -1}, "amplitude"),
+                       ({"kind": "trace", "file": "/etc/passwd"}, "profile.kind"), ([1], "profile")]:
+        ok, body = get(s, json.dumps({"profile": bad}))
+        assert not ok and field in body["error"], (bad, body)
+    assert get(s, '{"profile": null}')[1]["profile"] is None
+    stop_cleanly(proc)
+    # A trace that cannot be read stops the proxy before it starts, naming the file's line.
+    bad = tmp_path / "trace.csv"
+    bad.write_text("0.0, 0.1\nlater, 0.2\n")
+    out = subprocess.run([sys.executable, "-m", "teleop_lab.netem", "--profile-trace", str(bad)], cwd=ROOT,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and f"trace {bad}, line 2: 'later, 0.2'" in out.stderr, out.stderr

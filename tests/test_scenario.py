@@ -101,3 +101,50 @@ def test_channel_delay_sets_both_directions_unless_one_is_set_on_its_own() -> No
     assert (one.forward, one.back) == (0.3, 0.1)
     with pytest.raises(ScenarioError, match=r"^channel\.delay_forward = -0\.1: must be >= 0$"):
         load("paper-1dof", {"channel.delay_forward": -0.1})
+
+
+def test_a_delay_profile_gives_each_message_the_delay_of_its_send_time_and_keeps_order(tmp_path: Path) -> None:
+    # Steps: 60 ms, then 10 ms from t = 0.2 s. A message sent after the fall would be due sooner than
+    # those held from before it: it waits behind them (order kept), and they come out together.
+    sc = load("paper-2dof-random", {"duration": 0.5, "channel.delay": 0.03, "channel.profile.kind": "steps",
+                                    "channel.profile.points": [[0.0, 0.06], [0.2, 0.01]]})
+    loop = build(sc)
+    lag, echoes = {}, []
+    for k in range(500):
+        _, s, _ = loop.step(k * sc.dt)
+        lag[k] = s.seq - s.echo_seq
+        echoes.append(s.echo_seq)
+    assert {lag[k] for k in range(100, 259)} == {60}  # the last one sent before the fall is due at 0.259 s
+    assert lag[259] == 10 and {lag[k] for k in range(259, 500)} == {10}
+    assert all(b >= a for a, b in zip(echoes, echoes[1:], strict=False))  # never an older message after a newer one
+    # A trace file: rows of t, delay (a header and comments skipped), relative to the scenario file.
+    (tmp_path / "trace.csv").write_text("t_s, delay_s  # measured\n0.0, 0.02\n0.1, 0.04\n")
+    (tmp_path / "s.toml").write_text('base = "paper-2dof-random"\nduration = 0.3\n'
+                                     '[channel.profile]\nkind = "trace"\nfile = "trace.csv"\n')
+    loop = build(load(str(tmp_path / "s.toml")))
+    lags = [(lambda s: s.seq - s.echo_seq)(loop.step(k * 0.001)[1]) for k in range(300)]
+    assert set(lags[50:100]) == {20} and set(lags[200:]) == {40}
+    (tmp_path / "trace.csv").write_text("t_s, delay_s\n0.0, 0.02\n0.1, soon\n")
+    with pytest.raises(ScenarioError, match=r"^channel\.profile = .*trace\.csv, line 3: '0\.1, soon': must be two"):
+        build(load(str(tmp_path / "s.toml")))
+
+
+def test_delay_profiles_take_their_shape_and_refuse_what_cannot_be_one() -> None:
+    from teleop_lab.shared.blocks.channel import DelayProfile, profile_from_dict
+
+    ramp = DelayProfile("points", (1.0, 3.0), (0.1, 0.5))
+    assert [ramp.at(t, 9.0) for t in (0.0, 1.0, 2.0, 3.0, 7.0)] == pytest.approx([0.1, 0.1, 0.3, 0.5, 0.5])
+    steps = DelayProfile("points", (1.0, 3.0), (0.1, 0.5), linear=False)
+    assert [steps.at(t, 9.0) for t in (2.999, 3.0)] == [0.1, 0.5]
+    sine = DelayProfile("sine", amplitude=0.05, frequency_hz=0.5)
+    assert sine.at(0.5, 0.1) == pytest.approx(0.15) and sine.at(1.5, 0.02) == 0.0  # never below 0
+    assert profile_from_dict(ramp.as_dict()) == ramp and profile_from_dict(sine.as_dict()) == sine
+    for bad, field in [({"kind": "points", "points": [[1, 0.1], [1, 0.2]]}, "times"),
+                       ({"kind": "points", "points": [[0, -0.1]]}, "delays"),
+                       ({"kind": "points", "points": []}, "0 times"),
+                       ({"kind": "sine", "amplitude": -1}, "amplitude"), ({"kind": "walk"}, "kind"),
+                       ({"kind": "sine", "points": []}, "points"), ({"kind": "points", "points": "x"}, "points")]:
+        with pytest.raises(ValueError, match=field):
+            profile_from_dict(bad)
+    with pytest.raises(ScenarioError, match="channel.profile.kind"):
+        load("paper-1dof", {"channel.profile.kind": "walk"})

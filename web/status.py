@@ -246,9 +246,19 @@ def format_netem(d: dict | None) -> str:
     try:
         pace = "" if "pace" not in d else (f", pace {float(d['pace']):g}× real time" if float(d["pace"]) > 0
                                            else ", unpaced")
-        forward, back = float(d.get("delay_forward", d["delay"])), float(d.get("delay_back", d["delay"]))
-        delay = (f"delay {forward * 1e3:g} ms" if forward == back else
-                 f"delay {forward * 1e3:g} ms master → slave, {back * 1e3:g} ms slave → master")
+        each = {"forward": f"{float(d.get('delay_forward', d['delay'])) * 1e3:g} ms",
+                "back": f"{float(d.get('delay_back', d['delay'])) * 1e3:g} ms"}
+        profile = d.get("profile") or {}
+        if profile:  # the directions that follow it show it instead of a figure
+            if profile["kind"] == "sine":
+                shape = (f"{float(d['delay']) * 1e3:g} ± {float(profile['amplitude']) * 1e3:g} ms at "
+                         f"{float(profile['frequency_hz']):g} Hz")
+            else:
+                ms = [float(p[1]) * 1e3 for p in profile["points"]]
+                shape = f"{'ramps' if profile.get('linear', True) else 'steps'} over {min(ms):g}–{max(ms):g} ms"
+            each |= {k: shape for k in profile.get("directions", ())}
+        delay = (f"delay {each['forward']}" if each["forward"] == each["back"] else
+                 f"delay {each['forward']} master → slave, {each['back']} slave → master")
         return f"{delay}, jitter {float(d['jitter']) * 1e3:g} ms, loss {float(d['loss']) * 100:g} %{pace}"
     except (KeyError, TypeError, ValueError):
         return str(d)

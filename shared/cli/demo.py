@@ -27,6 +27,7 @@ import zenoh
 from teleop_lab.shared.analysis.series import Recorder
 from teleop_lab.shared.cli.records import unwritable
 from teleop_lab.shared.cli.supervisor import Supervisor, say
+from teleop_lab.shared.factory import delay_profile
 from teleop_lab.shared.loop import warm_up
 from teleop_lab.shared.messages import MasterState, SlaveState, SlaveTruth
 from teleop_lab.shared.scenario import Scenario, ScenarioError, load
@@ -179,6 +180,7 @@ def check_args(args: argparse.Namespace) -> tuple[Scenario, list[str]]:
                                                           ("channel.delay_forward", args.delay_forward),
                                                           ("channel.delay_back", args.delay_back),
                                                           ("duration", args.duration)) if v is not None})
+        delay_profile(scenario)  # a trace that cannot be read: said now, before anything starts
     except ScenarioError as exc:
         if not problems:
             raise
@@ -217,7 +219,11 @@ def main(argv: list[str] | None = None) -> int:
         sup.start("router", ["--listen", endpoint])
         conn = ["-e", endpoint]
         c = scenario.channel
-        split = ["--delay", repr(delay), "--delay-forward", repr(c.forward), "--delay-back", repr(c.back)]
+        profile = delay_profile(scenario)
+        split = ["--delay", repr(delay),
+                 *(["--delay-forward", repr(c.delay_forward)] if c.delay_forward is not None else []),
+                 *(["--delay-back", repr(c.delay_back)] if c.delay_back is not None else []),
+                 *(["--profile", json.dumps(profile.as_dict())] if profile is not None else [])]
         if args.lockstep:
             c = scenario.channel
             clock = ["--clock", "lockstep"]

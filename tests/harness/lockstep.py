@@ -7,6 +7,7 @@ bytes that crossed Zenoh, to be compared with the in-process loop's.
 
 from __future__ import annotations
 
+import json
 import subprocess
 import time
 from dataclasses import dataclass, field
@@ -15,6 +16,7 @@ from pathlib import Path
 import zenoh
 
 from teleop_lab.shared.codec import encode
+from teleop_lab.shared.factory import delay_profile
 from teleop_lab.shared.loop import build
 from teleop_lab.shared.scenario import Scenario, load
 from teleop_lab.shared.transport.keys import Keys
@@ -42,8 +44,12 @@ class Case:
 def netem_args(sc: Scenario) -> list[str]:
     """The proxy's flags for a scenario's channel, seed, period and duration, in lockstep."""
     c = sc.channel
-    return ["--clock", "lockstep", "--delay", repr(c.delay), "--delay-forward", repr(c.forward),
-            "--delay-back", repr(c.back), "--jitter", repr(c.jitter), "--loss", repr(c.loss),
+    profile = delay_profile(sc)
+    return ["--clock", "lockstep", "--delay", repr(c.delay),
+            *(["--delay-forward", repr(c.delay_forward)] if c.delay_forward is not None else []),
+            *(["--delay-back", repr(c.delay_back)] if c.delay_back is not None else []),
+            *(["--profile", json.dumps(profile.as_dict())] if profile is not None else []),
+            "--jitter", repr(c.jitter), "--loss", repr(c.loss),
             "--seed", str(sc.seed), "--dt", repr(sc.dt), "--duration", repr(sc.duration)]
 
 
