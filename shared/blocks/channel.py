@@ -51,12 +51,15 @@ class DelayProfile:
             if not self.times or len(self.times) != len(self.delays):
                 raise ValueError(f"profile: {len(self.times)} times and {len(self.delays)} delays: needs one "
                                  "delay per time, at least one")
+            # The first wrong value by its index: a trace may hold many thousands.
             for name, values in (("times", self.times), ("delays", self.delays)):
-                if not all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and v >= 0
-                           for v in values):
-                    raise ValueError(f"profile.{name} = {list(values)}: must be finite numbers of seconds >= 0")
-            if any(b <= a for a, b in zip(self.times, self.times[1:], strict=False)):
-                raise ValueError(f"profile.times = {list(self.times)}: must increase strictly")
+                for i, v in enumerate(values):
+                    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
+                        raise ValueError(f"profile.{name}[{i}] = {v!r}: must be a finite number of seconds >= 0")
+            for i in range(1, len(self.times)):
+                if self.times[i] <= self.times[i - 1]:
+                    raise ValueError(f"profile.times[{i}] = {self.times[i]!r}: must be later than the one before "
+                                     f"({self.times[i - 1]!r})")
         elif self.kind == "sine":
             for name in ("amplitude", "frequency_hz"):
                 v = getattr(self, name)
