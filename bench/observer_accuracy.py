@@ -34,6 +34,7 @@ from teleop_lab.shared.blocks.observer import (  # noqa: E402
     SuperTwistingObserver,
     SuperTwistingParams,
     levant_gains,
+    levant_stage,
 )
 
 TS = 1e-3
@@ -70,16 +71,20 @@ def run(est: Estimator, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 FORMS: dict[str, dict] = {
-    # name -> discretisation and gains: the paper's (the scenario's own in closed loop, Table 1 in open
-    # loop) or Levant's rule on observer.bounds
+    # name -> discretisation, gains (the paper's Table 1 or 2, else Levant's rule on the scenario's
+    # observer.bounds) and whether the recovery gains act (implicit-cell only)
     "explicit, paper gains": {"discretization": "explicit", "paper": True},
-    "implicit, paper gains (default)": {"discretization": "implicit", "paper": True},
+    "implicit, paper gains": {"discretization": "implicit", "paper": True},
     "implicit, rule gains": {"discretization": "implicit"},
-    "implicit-cell, rule gains": {"discretization": "implicit-cell"},
+    "implicit-cell, rule gains, no recovery": {"discretization": "implicit-cell", "recovery": False},
+    "implicit-cell, rule gains + recovery (default)": {"discretization": "implicit-cell"},
 }
-DEFAULT, CELL = "implicit, paper gains (default)", "implicit-cell, rule gains"
+DEFAULT = "implicit-cell, rule gains + recovery (default)"
+PAPER_FORM, NO_RECOVERY = "implicit, paper gains", "implicit-cell, rule gains, no recovery"
 MAIN = list(FORMS)  # the forms of the tables; the bound sweep adds more below
-PAPER_GAINS = {"lam": (30.0, 75.0, 130.0), "alpha": (250.0, 150.0, 200.0)}  # Table 1 (1-DOF case)
+#: The paper's observer gains: Table 1 (1-DOF, also the open loop's) and Table 2 (2-DOF).
+PAPER_GAINS = {1: {"lam": (30.0, 75.0, 130.0), "alpha": (250.0, 150.0, 200.0)},
+               2: {"lam": (25.0, 40.0, 90.0), "alpha": (385.0, 650.0, 900.0)}}
 CLOSED = ["paper-1dof", "paper-2dof-sine", "paper-2dof-random", "coarse-2dof-random", "coarse-1dof-small"]
 CLOSED_S = 10.0
 
@@ -97,11 +102,29 @@ def equal_raw(dq: np.ndarray, y: np.ndarray, sel: np.ndarray) -> float:
 
 
 def make_form(form: dict, n: int, cell: float) -> SuperTwistingObserver:
+    """A form in open loop: the rule's gains on the default ``observer.bounds``, the recovery as the
+    scenario default's (``recovery_counts`` quanta off the cell, Levant's rule on ``recovery_bound``)."""
     from teleop_lab.shared.scenario import ObserverConfig
 
-    gains = PAPER_GAINS if form.get("paper") else dict(zip(("lam", "alpha"), levant_gains(ObserverConfig().bounds),
-                                                              strict=True))
-    return SuperTwistingObserver(SuperTwistingParams(discretization=form["discretization"], cell=cell, **gains), n, TS)
+    o = ObserverConfig()
+    gains = PAPER_GAINS[1] if form.get("paper") else dict(zip(("lam", "alpha"), levant_gains(o.bounds), strict=True))
+    recovery = {"far": 2 * cell * o.recovery_counts, "recovery": levant_stage(o.recovery_bound)}
+    if form["discretization"] != "implicit-cell" or form.get("recovery") is False:
+        recovery = {}
+    return SuperTwistingObserver(SuperTwistingParams(discretization=form["discretization"], cell=cell, **gains,
+                                                     **recovery), n, TS)
+
+
+def form_overrides(form: dict, n: int) -> dict[str, object]:
+    """The scenario settings of a form in the loop of an ``n``-joint scenario (its own bounds)."""
+    over: dict[str, object] = {"observer.discretization": form["discretization"]}
+    if form.get("paper"):
+        over |= {f"observer.{k}": list(v) for k, v in PAPER_GAINS[2 if n > 1 else 1].items()}
+    if form.get("recovery") is False:
+        over["observer.recovery_bound"] = 0.0
+    if "bounds" in form:
+        over["observer.bounds"] = list(form["bounds"])
+    return over
 
 
 def open_loop() -> list[dict]:
@@ -127,13 +150,8 @@ def closed_case(args: tuple[str, str]) -> dict:
     from teleop_lab.shared.scenario import load
 
     name, form_name = args
-    form = FORMS[form_name]
-    over: dict[str, object] = {"duration": CLOSED_S, "observer.discretization": form["discretization"]}
-    if not form.get("paper"):
-        over |= {"observer.lam": [], "observer.alpha": []}  # Levant's rule on observer.bounds
-    if "bounds" in form:
-        over["observer.bounds"] = list(form["bounds"])
-    sc = load(name, over)
+    n = 2 if load(name).slave.robot.kind == "2dof" else 1
+    sc = load(name, {"duration": CLOSED_S, **form_overrides(FORMS[form_name], n)})
     try:
         r = run_experiment(scenario=sc)
     except SimulationError as exc:
@@ -148,17 +166,18 @@ def closed_case(args: tuple[str, str]) -> dict:
             "equal_raw": equal_raw(s["dq_hat"], s["q_s_meas"], sel)}
 
 
-SWEEP_L1 = (20.0, 30.0, 40.0, 60.0)  # |q̈| bounds tried for the default form
-SWEEP_ON = tuple(CLOSED)
+
+SWEEP_L1 = (6.0, 8.0, 10.0, 12.0, 20.0, 40.0)  # |q̈| bounds tried for the default form, per scenario
+RAW_LIMIT = 0.03  # the bound's criterion: = raw at most 3 % (the 5 % of tests/test_observer.py with a margin)
 
 
 def sweep_form(L1: float) -> str:
-    name = f"implicit-cell, L1 = {L1:g}"
+    name = f"default, L1 = {L1:g}"
     FORMS.setdefault(name, {"discretization": "implicit-cell", "bounds": (L1, 1000.0, 10000.0), "sweep": True})
     return name
 
 
-for _L1 in SWEEP_L1:  # at import: the spawned workers look the forms up by name
+for _L1 in SWEEP_L1:  # at import, so that the pool's spawned workers know the sweep's forms too
     sweep_form(_L1)
 
 
@@ -168,18 +187,25 @@ def closed_loop() -> list[dict]:
     from tqdm import tqdm
 
     jobs = [(n, f) for n in CLOSED for f in list(FORMS) if not FORMS[f].get("sweep")]
-    jobs += [(n, sweep_form(L1)) for n in SWEEP_ON for L1 in SWEEP_L1]
+    jobs += [(n, sweep_form(L1)) for n in CLOSED for L1 in SWEEP_L1]
     with mp.get_context("spawn").Pool(min(2, os.cpu_count() or 1)) as pool:
         return list(tqdm(pool.imap(closed_case, jobs), total=len(jobs), desc="closed loop", unit="run",
                          file=sys.stderr))
 
 
+def chosen_bound(by: dict, name: str) -> float | None:
+    """The sweep's criterion: the largest L1 whose run equals the raw difference in <= RAW_LIMIT."""
+    ok = [L1 for L1 in SWEEP_L1 if "error" not in by[(name, sweep_form(L1))]
+          and by[(name, sweep_form(L1))]["equal_raw"] <= RAW_LIMIT]
+    return max(ok) if ok else None
+
+
 def main() -> None:
-    from teleop_lab.shared.scenario import ObserverConfig
+    from teleop_lab.shared.scenario import ObserverConfig, load
 
-
-    bounds = ObserverConfig().bounds
-    lam, alpha = levant_gains(bounds)
+    o = ObserverConfig()
+    lam, alpha = levant_gains(o.bounds)
+    lam_r, alpha_r = levant_stage(o.recovery_bound)
     ol, cl = open_loop(), closed_loop()
     forms = [*MAIN, FD_FORM]
     out = [
@@ -191,14 +217,17 @@ def main() -> None:
         "`implicit` (each stage's set-valued sign solved in closed form) and `implicit-cell` (implicit, the "
         "first stage taking the encoder reading as its quantisation cell `[y − Δ/2, y + Δ/2]`), and the "
         "finite-difference baseline (backward difference + 20 Hz first-order low-pass). *Paper gains*: "
-        "the scenario's own (Table 1's λ = 30, 75, 130, α = 250, 150, 200 on 1-DOF and in open loop; Table 2's "
-        "λ = 25, 40, 90, α = 385, 650, 900 on 2-DOF): the default. *Rule gains* (`observer.lam = []`, "
-        "`observer.alpha = []`): Levant's rule "
-        "λ = 1.5 √L, α = 1.1 L on the bounds `observer.bounds` = "
-        f"{', '.join(f'{b:g}' for b in bounds)} (|q̈| rad/s², |q⃛| rad/s³, |q⁽⁴⁾| rad/s⁴): "
-        f"λ = {', '.join(f'{x:.1f}' for x in lam)}, α = {', '.join(f'{x:g}' for x in alpha)} "
-        "(the |q̈| bound from the sweep at the end). *Floor*: `Δ / (Ts √6)`, the RMS "
-        "error of the raw backward difference from quantisation alone. *= raw*: the share of samples, among "
+        "Table 1's λ = 30, 75, 130, α = 250, 150, 200 (1-DOF, and the open loop), Table 2's λ = 25, 40, 90, "
+        "α = 385, 650, 900 (2-DOF); the scenarios `examples/scenarios/paper-observer-1dof.toml`, "
+        "`paper-observer-2dof.toml` run them. *Rule gains*: Levant's rule λ = 1.5 √L, α = 1.1 L on the "
+        "scenario's `observer.bounds` (|q̈| rad/s², |q⃛| rad/s³, |q⁽⁴⁾| rad/s⁴; in open loop the default "
+        f"{', '.join(f'{b:g}' for b in o.bounds)}: λ = {', '.join(f'{x:.1f}' for x in lam)}, "
+        f"α = {', '.join(f'{x:g}' for x in alpha)}); L1 is the scenario's, chosen by the sweep below. "
+        "*Recovery*: in a sample whose predicted position lies more than "
+        f"`observer.recovery_counts` = {o.recovery_counts:g} counts outside the cell, the first stage uses "
+        f"Levant's rule on `observer.recovery_bound` = {o.recovery_bound:g} rad/s² (λ1 = {lam_r:.1f}, "
+        f"α1 = {alpha_r:g}). *The default*: implicit-cell, rule gains, recovery. *Floor*: `Δ / (Ts √6)`, the "
+        "RMS error of the raw backward difference from quantisation alone. *= raw*: the share of samples, among "
         "those where the encoder moved, in which the velocity estimate equals the raw backward difference "
         "`(y_k − y_{k−1}) / Ts` to 1e-9.",
         "",
@@ -216,36 +245,35 @@ def main() -> None:
         out.append(f"| {bits}-bit | {amp} rad, {freq} Hz | {nz} | {row['floor']:.4f} | " + " | ".join(cells) + " |")
     out += ["", f"## Closed loop: the scenario with each form in the slave, {CLOSED_S:g} s, from t = {SKIP:g} s", "",
             "Tracking NRMSE / velocity RMSE (rad/s, joints pooled) / = raw; *FD* is the baseline computed "
-            "alongside in the default form's run.", "",
-            "| scenario | floor | " + " | ".join(MAIN) + " | FD (default's run) |", "|" + "---|" * (3 + len(MAIN))]
+            "alongside in the default's run, on its trajectory.", "",
+            "| scenario | L1 | floor | " + " | ".join(MAIN) + " | FD (default's run) |", "|" + "---|" * (4 + len(MAIN))]
     by = {(r["name"], r["form"]): r for r in cl}
-    default = DEFAULT
     for name in CLOSED:
         cells = []
         for f in MAIN:
             r = by[(name, f)]
             cells.append(f"diverged ({r['error']})" if "error" in r else
-                         f"{r['nrmse']:.4f} / {r['vel']:.4f} / {r['equal_raw']:.0%}")
-        d = by[(name, default)]
-        fl = d.get("floor", float("nan"))
-        out.append(f"| {name} | {fl:.4f} | " + " | ".join(cells) + f" | {d.get('fd', float('nan')):.4f} |")
-    sweep = [f"implicit-cell, L1 = {L1:g}" for L1 in SWEEP_L1]
-    out += ["", "## The |q̈| bound of the default gains", "",
-            "`implicit-cell` with L1 = |q̈| bound (L2, L3 = 1000, 10000): tracking NRMSE / "
-            "velocity RMSE / = raw.", "", "| L1 | " + " | ".join(SWEEP_ON) + " |", "|" + "---|" * (1 + len(SWEEP_ON))]
-    for L1, f in zip(SWEEP_L1, sweep, strict=True):
-        rs = [by[(n, f)] for n in SWEEP_ON]
-        cells = ["diverged" if "error" in r else f"{r['nrmse']:.4f} / {r['vel']:.4f} / {r['equal_raw']:.0%}"
-                 for r in rs]
-        out.append(f"| {L1:g} | " + " | ".join(cells) + " |")
-    score = {L1: float(np.mean([by[(n, f)].get("vel", math.inf) / by[(n, f)].get("floor", 1.0) for n in SWEEP_ON]))
-             for L1, f in zip(SWEEP_L1, sweep, strict=True)}
-    best = min(score, key=score.get)
-    chosen = ObserverConfig().bounds[0]
-    out += ["", f"Criterion: the lowest mean over these scenarios of velocity RMSE / floor: L1 = {best:g} "
-            f"({score[best]:.3f}); `observer.bounds` holds {chosen:g}"
-            + (" (the same)." if best == chosen else f" ({score[chosen]:.3f}): not the best of this run.")]
-    restart = {f: switch_back(f) for f in (DEFAULT, CELL)}
+                         f"{r['nrmse']:.4f} / {r['vel']:.4f} / {r['equal_raw']:.1%}")
+        d = by[(name, DEFAULT)]
+        out.append(f"| {name} | {load(name).observer.bounds[0]:g} | {d.get('floor', float('nan')):.4f} | "
+                   + " | ".join(cells) + f" | {d.get('fd', float('nan')):.4f} |")
+    out += ["", "## The |q̈| bound L1 of each scenario", "",
+            "The default with L1 from the grid (L2, L3 = 1000, 10000): tracking NRMSE / velocity RMSE / = raw. "
+            f"Criterion: the largest L1 whose estimate equals the raw difference in at most {RAW_LIMIT:.0%} of the "
+            "moving samples (the 5 % of the tests, with a margin); larger L1 follows larger accelerations, but on a "
+            "fine encoder its exact-sliding zone h²α1 grows towards the cell and its steps land on the cell's "
+            "edges, where two in a row give the raw difference.", "",
+            "| scenario | " + " | ".join(f"L1 = {L1:g}" for L1 in SWEEP_L1) + " | criterion's L1 | scenario's L1 |",
+            "|" + "---|" * (3 + len(SWEEP_L1))]
+    for name in CLOSED:
+        cells = []
+        for L1 in SWEEP_L1:
+            r = by[(name, sweep_form(L1))]
+            cells.append("diverged" if "error" in r else f"{r['nrmse']:.4f} / {r['vel']:.4f} / {r['equal_raw']:.1%}")
+        best, own = chosen_bound(by, name), load(name).observer.bounds[0]
+        out.append(f"| {name} | " + " | ".join(cells) + f" | {'none' if best is None else f'{best:g}'} | {own:g}"
+                   + ("" if best == own else " (differs)") + " |")
+    restart = {f: switch_back(f) for f in (DEFAULT, NO_RECOVERY, PAPER_FORM)}
     out += ["", "## A restart while the slave moves", "",
             f"`{SWITCH_ON}`, in process: ismc for {SWITCH_S[0]:g} s, `pd` for {SWITCH_S[1]:g} s, ismc again (each "
             "switch restarts both sites from rest, as a service's `configure` does, while the slave moves); "
@@ -263,8 +291,7 @@ def main() -> None:
     for r in conv:
         out.append(f"| {r['form']} | " + (f"{r['conv'] * 1e3:.0f} ms" if r["conv"] < r["end"] else "not in the run")
                    + " |")
-    out += ["", "## What it shows", "", *notes(ol, by, default), *restart_notes(restart, by),
-            *convergence_notes(conv), ""]
+    out += ["", "## What it shows", "", *notes(ol, by), *restart_notes(restart), *convergence_notes(conv), ""]
     text = "\n".join(out)
     print(text)
     (ROOT / "docs").mkdir(exist_ok=True)
@@ -286,10 +313,7 @@ def convergence(form_name: str) -> dict:
     if form_name == FD_FORM:
         over["observer.kind"] = "finite-difference"
     else:
-        form = FORMS[form_name]
-        over["observer.discretization"] = form["discretization"]
-        if not form.get("paper"):
-            over |= {"observer.lam": [], "observer.alpha": []}
+        over |= form_overrides(FORMS[form_name], 2)
     sc = load(CONV_ON, over)
     m = run_experiment(scenario=sc).metrics
     return {"form": form_name, "conv": float(m["observer_convergence_s"]), "band": float(m["observer_band"]),
@@ -313,17 +337,15 @@ def _fmt_error() -> str:
     return ", ".join(f"{e:+g}" for e in CONV_ERROR)
 
 
+
+
 def switch_back(form_name: str) -> tuple[float, float]:
     """Tracking NRMSE before a switch to pd and in the seconds after switching back to ismc."""
     from teleop_lab.shared.loop import build
     from teleop_lab.shared.scenario import load
     from teleop_lab.shared.transport.live_metrics import tracking
 
-    form = FORMS[form_name]
-    over: dict[str, object] = {"duration": sum(SWITCH_S), "observer.discretization": form["discretization"]}
-    if not form.get("paper"):
-        over |= {"observer.lam": [], "observer.alpha": []}
-    sc = load(SWITCH_ON, over)
+    sc = load(SWITCH_ON, {"duration": sum(SWITCH_S), **form_overrides(FORMS[form_name], 2)})
     loop = build(sc)
     rows: list[tuple[float, bool, np.ndarray, np.ndarray]] = []
     marks = np.cumsum([SWITCH_S[0], SWITCH_S[1], SWITCH_S[2]])
@@ -346,50 +368,56 @@ def switch_back(form_name: str) -> tuple[float, float]:
     return score(0.0, marks[0]), score(marks[1] + sc.channel.delay, marks[2])
 
 
-def restart_notes(restart: dict[str, tuple[float, float]], by: dict) -> list[str]:
+def restart_notes(restart: dict[str, tuple[float, float]]) -> list[str]:
     lines = []
     for f, (b, a) in restart.items():
         ok = a <= 3 * b
         lines.append(f"- After a restart while moving, {f}: tracking NRMSE {a:.4f} against {b:.4f} before "
                      f"({a / b:.1f}×; criterion of tests/test_web_controller.py: ≤ 3×): "
                      + ("recovers." if ok else "does not recover."))
-    d, c = restart[DEFAULT], restart[CELL]
-    beats_floor = all(by[(n, CELL)].get("vel", math.inf) < by[(n, CELL)].get("floor", 0.0) for n in CLOSED)
+    d, c = restart[DEFAULT], restart[NO_RECOVERY]
     if c[1] > 3 * c[0] and d[1] <= 3 * d[0]:
-        lines.append(f"- So {CELL} is not the default: "
-                     + ("it beats the floor in every closed-loop scenario above, but " if beats_floor else "")
-                     + "it does not recover from a restart while the slave moves, which the default does.")
+        lines.append("- So the recovery gains are what let the low rule gains run the loop: without them the same "
+                     "form does not recover (criterion above).")
     return lines
 
 
-def notes(ol: list[dict], by: dict, default: str) -> list[str]:
+def notes(ol: list[dict], by: dict) -> list[str]:
     """Each sentence with its number and the criterion that decides it."""
     lines = []
     for name in CLOSED:
-        d, c = by[(name, default)], by[(name, CELL)]
-        if "error" in d or "error" in c:
-            lines.append(f"- **{name}**: a form diverged ({d.get('error') or c.get('error')}).")
+        d, p = by[(name, DEFAULT)], by[(name, PAPER_FORM)]
+        if "error" in d or "error" in p:
+            lines.append(f"- **{name}**: a form diverged ({d.get('error') or p.get('error')}).")
             continue
         lines.append(
-            f"- **{name}**: the default's velocity RMSE {d['vel']:.4f} rad/s, = raw in {d['equal_raw']:.0%} of the "
-            f"moving samples; {CELL} {c['vel']:.4f} rad/s, "
-            f"{'below' if c['vel'] < c['floor'] else 'not below'} the floor {c['floor']:.4f} (criterion: RMSE < "
-            f"floor), {'below' if c['vel'] < c['fd'] else 'not below'} FD + 20 Hz on its own trajectory "
-            f"({c['fd']:.4f}), = raw in {c['equal_raw']:.0%} (the 5 % this project aims for: "
-            f"{'met' if c['equal_raw'] <= 0.05 else 'not met'}).")
+            f"- **{name}**: the default's velocity RMSE {d['vel']:.4f} rad/s, "
+            f"{'below' if d['vel'] < d['floor'] else 'not below'} the floor {d['floor']:.4f} (criterion: RMSE < "
+            f"floor), {'below' if d['vel'] < d['fd'] else 'not below'} FD + 20 Hz on its own trajectory "
+            f"({d['fd']:.4f}; criterion: RMSE < FD's), = raw in {d['equal_raw']:.1%} of the moving samples "
+            f"(criterion of the tests: ≤ 5 %: {'met' if d['equal_raw'] <= 0.05 else 'not met'}); the paper's gains, "
+            f"implicit: {p['vel']:.4f} rad/s, = raw in {p['equal_raw']:.1%}.")
     for row in ol:
         bits, amp, freq, noise = row["case"]
-        v = row["forms"][CELL][0]
-        fd = row["forms"]["FD + 20 Hz LPF"][0]
+        v = row["forms"][DEFAULT][0]
+        fd = row["forms"][FD_FORM][0]
         acc = amp * (2 * math.pi * freq) ** 2
+        nz = f", {noise * 1e3:g} mrad noise" if noise else ""
         if v > row["floor"] and v > fd:
             from teleop_lab.shared.scenario import ObserverConfig
 
-            nz = f", {noise * 1e3:g} mrad noise" if noise else ""
+            bound, bare = ObserverConfig().bounds[0], row["forms"][NO_RECOVERY][0]
+            why = []
+            if acc > bound:
+                why.append(f"the motion's |q̈| reaches {acc:.0f} rad/s², above the bound {bound:g} its gains are made "
+                           "for (criterion: peak > bound)")
+            if bare < v:
+                why.append(f"without the recovery gains it gets {bare:.3f}: here the recovery gains cost it "
+                           "(criterion: RMSE without < with)")
             lines.append(
-                f"- Open loop, {bits}-bit, {amp} rad at {freq} Hz{nz}: {CELL} loses (velocity RMSE {v:.3f} "
-                f"against FD {fd:.3f}): the motion's |q̈| reaches {acc:.0f} rad/s², above the bound "
-                f"{ObserverConfig().bounds[0]:g} its gains are made for (criterion: RMSE above both the floor and FD).")
+                f"- Open loop, {bits}-bit, {amp} rad at {freq} Hz{nz}: the default loses (velocity RMSE {v:.3f} "
+                f"against FD {fd:.3f}; criterion: RMSE above both the floor and FD)"
+                + ("; " + "; ".join(why) if why else "") + ".")
     return lines
 
 

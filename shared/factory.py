@@ -27,6 +27,7 @@ from teleop_lab.shared.blocks.observer import (
     SuperTwistingObserver,
     SuperTwistingParams,
     levant_gains,
+    levant_stage,
 )
 from teleop_lab.shared.blocks.operator import Operator, OperatorParams
 from teleop_lab.shared.blocks.slave_controller import SlaveISMCParams
@@ -106,16 +107,22 @@ def make_estimator(scenario: Scenario, kind: str, n: int) -> Estimator:
 
 def observer_params(scenario: Scenario) -> SuperTwistingParams:
     """The super-twisting observer of a scenario: its gains (given, or Levant's rule on its
-    ``bounds``) and, for ``implicit-cell``, the encoder's cell half-width ``Δ/2``."""
+    ``bounds``), the encoder's cell half-width ``Δ/2`` and, for ``implicit-cell``, the recovery
+    gains (Levant's rule on ``recovery_bound``) beyond ``recovery_counts`` counts off the cell."""
     o = scenario.observer
     for name in ("lam", "alpha"):
         if len(getattr(o, name)) not in (0, 3):
             raise ScenarioError(f"observer.{name}", list(getattr(o, name)), "needs 3 values, or none (Levant's rule)")
     lam, alpha = levant_gains(o.bounds)
     cpr = scenario.encoder.counts_per_rev
+    cell = math.pi / cpr if cpr else 0.0
+    far, recovery = 0.0, (0.0, 0.0)
+    if o.recovery_bound > 0 and cell > 0:
+        far = 2 * cell * o.recovery_counts
+        recovery = levant_stage(o.recovery_bound)
     try:
-        return SuperTwistingParams(o.lam or lam, o.alpha or alpha, o.eps, o.discretization, o.output,
-                                   math.pi / cpr if cpr else 0.0)
+        return SuperTwistingParams(o.lam or lam, o.alpha or alpha, o.eps, o.discretization, o.output, cell, far,
+                                   recovery)
     except ValueError as exc:
         raise ScenarioError("observer", o.discretization, str(exc)) from None
 

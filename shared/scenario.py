@@ -147,30 +147,42 @@ class SlaveConfig:
 class ObserverConfig:
     """The slave's velocity/acceleration estimator (eq. 41–45, or the baseline).
 
+    The default is the super-twisting observer discretised ``implicit-cell`` with gains from
+    Levant's rule on ``bounds`` and recovery gains for a lost sliding (docs/observer.md: why, and
+    how the bounds were chosen). The paper's own gains and form are a scenario:
+    ``examples/scenarios/paper-observer-1dof.toml`` and ``paper-observer-2dof.toml``.
+
     Attributes:
-        lam, alpha: The three stages' gains λ, α (default: the paper's Table 1); empty (``[]``):
-            Levant's rule on ``bounds`` (``λ = 1.5 √L``, ``α = 1.1 L`` per stage,
+        lam, alpha: The three stages' gains λ, α; empty (``[]``, the default): Levant's rule on
+            ``bounds`` (``λ = 1.5 √L``, ``α = 1.1 L`` per stage,
             :func:`shared.blocks.observer.levant_gains`).
-        bounds: ``L1, L2, L3``: the bounds of the slave's ``|q̈|``, ``|q⃛|``, ``|q⁽⁴⁾|`` the rule's
-            gains are made for (rad/s², rad/s³, rad/s⁴); docs/observer.md says how they were chosen.
-        discretization: ``implicit`` (default): each stage's sign solved implicitly; ``implicit-cell``:
-            implicit, the measurement taken as its encoder cell (``Δ/2`` either side,
-            ``Δ = 2π / encoder.counts_per_rev``); ``explicit``: forward Euler. docs/observer.md
-            compares them (with the paper's gains on a 17-bit encoder, ``implicit`` is the raw
-            backward difference; ``implicit-cell`` with the rule's gains is not, but it does not
-            recover from a restart while the slave moves).
+        bounds: ``L1, L2, L3``: the ``|q̈|``, ``|q⃛|``, ``|q⁽⁴⁾|`` the rule's gains are made for
+            (rad/s², rad/s³, rad/s⁴). ``L1`` is chosen per robot as the largest value of a grid
+            whose estimate equals the raw backward difference in at most 3 % of the moving samples
+            (bench/observer_accuracy.py; 10 for the 1-DOF slave, 6 for the 2-DOF one).
+        discretization: ``implicit-cell`` (default): each stage's sign solved implicitly, the
+            measurement taken as its encoder cell (``Δ/2`` either side,
+            ``Δ = 2π / encoder.counts_per_rev``); ``implicit``: the same on the reading itself
+            (with the paper's gains on a 17-bit encoder, the raw backward difference);
+            ``explicit``: forward Euler.
+        recovery_bound: ``implicit-cell`` only: the ``|q̈|`` (rad/s²) of the recovery gains (Levant's
+            rule), used by the first stage in a sample whose predicted position lies more than
+            ``recovery_counts`` encoder counts outside the cell; 0: no recovery.
+        recovery_counts: That distance, in counts.
         initial_error: The estimator's velocity estimate at the start, per joint (rad/s, or m/s
             for a prismatic joint), while the slave starts at rest: an initial estimation error
             to measure the convergence from (``observer_convergence_s``); empty: none.
     """
 
     kind: ObserverKind = "super-twisting"
-    lam: tuple[Positive, ...] = (30.0, 75.0, 130.0)
-    alpha: tuple[Positive, ...] = (250.0, 150.0, 200.0)
-    bounds: tuple[Positive, Positive, Positive] = (20.0, 1000.0, 10000.0)
+    lam: tuple[Positive, ...] = ()
+    alpha: tuple[Positive, ...] = ()
+    bounds: tuple[Positive, Positive, Positive] = (10.0, 1000.0, 10000.0)
     eps: tuple[Positive, Positive] = (0.01, 0.05)
-    discretization: Literal["explicit", "implicit", "implicit-cell"] = "implicit"
+    discretization: Literal["explicit", "implicit", "implicit-cell"] = "implicit-cell"
     output: Literal["tilde", "hat"] = "tilde"
+    recovery_bound: NonNeg = 400.0
+    recovery_counts: Positive = 4.0
     fd_cutoff_hz: Positive = 20.0
     initial_error: tuple[float, ...] = ()
 

@@ -362,29 +362,92 @@ def test_cell_must_be_a_finite_half_width() -> None:
             SuperTwistingParams(cell=bad)  # type: ignore[arg-type]
 
 
-@pytest.mark.parametrize("name", ["paper-1dof", "paper-2dof-sine"])
-def test_implicit_cell_observes_where_the_default_copies_the_difference(name: str) -> None:
-    """implicit-cell with Levant's rule on the stated bounds, in the closed loop, against the
-    quantisation floor Δ/(Ts √6) of the raw backward difference and against copying it; the default
-    (the paper's gains, implicit) equals the raw difference in every moving sample (docs/observer.md:
-    it stays the default because implicit-cell does not recover from a restart while moving)."""
+def closed_loop_velocity(name: str, over: dict | None = None, duration: float = 8.0) -> dict[str, float]:
+    """A closed-loop run of scenario ``name``: the slave's velocity estimate against the
+    simulator's truth from t = 2 s: its RMSE, the finite-difference baseline's on the same
+    trajectory, the quantisation floor Δ/(Ts √6), and the share of the samples where the encoder
+    moved in which the estimate is the raw backward difference (to 1e-9)."""
     from teleop_lab.shared.experiment import run as run_experiment
     from teleop_lab.shared.scenario import load
 
-    def velocity(over: dict) -> tuple[float, float, float]:
-        sc = load(name, {"duration": 6.0, **over})
-        s = run_experiment(scenario=sc).series
-        sel = s["t"] >= 2.0
-        bd = np.vstack([np.zeros((1, s["q_s_meas"].shape[1])), np.diff(s["q_s_meas"], axis=0)]) / sc.dt
-        moving = sel[:, None] & (bd != 0)
-        equal = float(np.mean(np.abs(s["dq_hat"] - bd)[moving] < 1e-9))
-        floor = 2 * math.pi / sc.encoder.counts_per_rev / sc.dt / math.sqrt(6)
-        return float(rms(s["dq_hat"][sel] - s["dq_s"][sel], axis=None)), equal, floor
+    sc = load(name, {"duration": duration, **(over or {})})
+    s = run_experiment(scenario=sc).series
+    sel = s["t"] >= 2.0
+    bd = np.vstack([np.zeros((1, s["q_s_meas"].shape[1])), np.diff(s["q_s_meas"], axis=0)]) / sc.dt
+    moving = sel[:, None] & (bd != 0)
+    assert moving.sum() > 1000  # the slave moves in this window
+    return {"rmse": float(rms(s["dq_hat"][sel] - s["dq_s"][sel], axis=None)),
+            "fd": float(rms(s["dq_fd"][sel] - s["dq_s"][sel], axis=None)),
+            "floor": 2 * math.pi / sc.encoder.counts_per_rev / sc.dt / math.sqrt(6),
+            "equal_raw": float(np.mean(np.abs(s["dq_hat"] - bd)[moving] < 1e-9))}
 
-    v, equal, floor = velocity({"observer.discretization": "implicit-cell", "observer.lam": [], "observer.alpha": []})
-    v_old, equal_old, _ = velocity({})
-    print(f"\n{name}: implicit-cell {v:.4f} rad/s, = raw {equal:.0%}; the default {v_old:.4f}, "
-          f"= raw {equal_old:.0%}; floor {floor:.4f}")
-    assert equal_old > 0.99  # the finding: the default copies the difference
-    assert v < 0.8 * floor  # measured 0.61 (1-DOF) and 0.39 (2-DOF) of the floor
-    assert equal < 0.5  # measured 22-25 %: the exact-sliding steps at cell edges (docs/observer.md)
+
+PAPER = ["paper-1dof", "paper-1dof-delay", "paper-2dof-sine", "paper-2dof-random", "paper-2dof-contact"]
+
+
+@pytest.mark.parametrize("name", PAPER)
+def test_default_observer_is_not_the_raw_backward_difference(name: str) -> None:
+    """The issue's criterion: the default observer's velocity equals the raw backward difference
+    in at most 5 % of the moving samples, on every paper scenario (measured: 1.4-2.7 %), and it
+    stays below the quantisation floor."""
+    v = closed_loop_velocity(name, duration=12.0 if name in ("paper-1dof-delay", "paper-2dof-contact") else 8.0)
+    print(f"\n{name}: {v}")
+    assert v["equal_raw"] <= 0.05
+    assert v["rmse"] < v["floor"]
+
+
+def test_default_observer_beats_the_floor_and_fd_on_paper_2dof_sine() -> None:
+    v = closed_loop_velocity("paper-2dof-sine")
+    print(f"\n{v}")
+    assert v["rmse"] < v["floor"] and v["rmse"] < v["fd"]  # measured 0.0070 < 0.0073 < 0.0196 over 10 s
+
+
+@pytest.mark.parametrize("n", [1, 2])
+def test_the_papers_observer_copies_the_raw_difference(n: int) -> None:
+    """The paper's gains, implicit, on the 17-bit encoder (the example scenario keeps them): the raw
+    backward difference in every moving sample, the finding that made them a scenario, not the default."""
+    v = closed_loop_velocity(f"examples/scenarios/paper-observer-{n}dof.toml")
+    assert v["equal_raw"] > 0.99
+
+
+def test_recovery_never_acts_while_the_motion_respects_the_bound() -> None:
+    """Without the recovery gains, paper-2dof-sine gives the same messages bit for bit: the prediction
+    never leaves the cell by recovery_counts there."""
+    from teleop_lab.shared.loop import build
+    from teleop_lab.shared.scenario import load
+
+    def slave_messages(over: dict) -> list:
+        loop = build(load("paper-2dof-sine", {"duration": 4.0, **over}))
+        return [loop.step(k * 1e-3)[1] for k in range(4000)]
+
+    a, b = slave_messages({}), slave_messages({"observer.recovery_bound": 0.0})
+    for field in ("q", "dq_hat", "ddq_hat", "u", "Omega"):
+        assert np.array_equal([getattr(m, field) for m in a], [getattr(m, field) for m in b]), field
+    assert np.ptp([m.q for m in a], axis=0).min() > 0.3  # and the slave did move
+
+
+def test_recovery_gains_catch_a_motion_far_beyond_the_bound() -> None:
+    """Started at rest while the joint already turns at 1 rad/s (a restart while moving): with
+    α1 = 1.1 · 6 the estimate may change by 6.6 mrad/s per sample and needs > 150 samples; the
+    recovery gains (Levant's rule on 400 rad/s²) bring it within 0.1 rad/s in under 30 ms."""
+    cell = math.pi / 2**17
+    lam, alpha = SuperTwistingParams.levant((6.0, 1000.0, 10000.0)).lam, SuperTwistingParams.levant(
+        (6.0, 1000.0, 10000.0)).alpha
+    t = np.arange(501) * H
+    y = encoder(0.1 + 1.0 * t, 17)[:, None]
+
+    def settle(**kw) -> float:
+        dq, _, _ = run(st(lam=lam, alpha=alpha, discretization="implicit-cell", cell=cell, **kw), y)
+        off = np.nonzero(np.abs(dq[:, 0] - 1.0) > 0.1)[0]
+        return float(t[off[-1] + 1]) if off[-1] + 1 < len(t) else math.inf
+
+    slow = settle()
+    fast = settle(far=8 * cell, recovery=(30.0, 440.0))
+    assert slow > 0.15 and fast < 0.03, (slow, fast)
+
+
+def test_recovery_needs_its_gains() -> None:
+    with pytest.raises(ValueError, match="recovery"):
+        SuperTwistingParams(discretization="implicit-cell", cell=1e-5, far=1e-4)
+    with pytest.raises(ValueError, match="far"):
+        SuperTwistingParams(far=-1.0)

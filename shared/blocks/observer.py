@@ -34,6 +34,15 @@ error is measured from that cell (zero inside it). With ``h²α1`` larger than t
 implicit form's exact-sliding step lands on ``y`` every sample and ``x̃2`` becomes the raw
 backward difference (the quantisation floor ``Δ / (h √6)`` RMS); from the cell, a prediction
 inside it is kept, so ``x̃2`` integrates rather than copies. docs/observer.md has the numbers.
+
+Gains low enough for that (Levant's rule on a small ``|q̈|`` bound) cannot follow a transient far
+beyond the bound: after a restart while the slave moves, ``x̃2`` may change by only ``h α1`` per
+sample and the closed loop diverges. So a sample whose predicted position lies more than ``far``
+outside the cell runs the first stage with the larger ``recovery`` gains: a gain switched on the
+observation error, in the manner of the variable-gain differentiators of Levant & Livne
+("Globally convergent differentiators with variable gains", Int. J. Control 91(9), 2018). While
+the motion respects the bound the prediction stays within a few quanta of the cell and the
+switch never acts (docs/observer.md counts it).
 """
 
 from __future__ import annotations
@@ -95,6 +104,10 @@ class SuperTwistingParams:
             On a fine encoder with the paper's gains, ``h²α1`` is several quanta, so plain
             ``"implicit"`` lands on ``y`` at every sample and its ``x̃2`` is the raw backward
             difference of the encoder (docs/observer.md).
+        far: For ``"implicit-cell"``: a predicted position farther than this outside the cell
+            (rad) means the first stage has lost sliding (a restart while moving, a blow); that
+            sample's first stage then uses ``recovery`` instead of ``λ1, α1``. 0: never.
+        recovery: ``(λ1, α1)`` of such a sample.
     """
 
     lam: tuple[float, float, float] = (30.0, 75.0, 130.0)
@@ -103,6 +116,8 @@ class SuperTwistingParams:
     discretization: Literal["explicit", "implicit", "implicit-cell"] = "implicit"
     output: Literal["tilde", "hat"] = "tilde"
     cell: float = 0.0
+    far: float = 0.0
+    recovery: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self) -> None:
         _check_positive("lam", self.lam, 3)
@@ -113,9 +128,12 @@ class SuperTwistingParams:
                              "'implicit-cell'")
         if self.output not in ("tilde", "hat"):
             raise ValueError(f"output = {self.output!r}: must be 'tilde' or 'hat'")
-        c = self.cell
-        if isinstance(c, bool) or not isinstance(c, int | float) or not math.isfinite(c) or c < 0:
-            raise ValueError(f"cell = {c!r}: must be a finite half-width >= 0 (rad)")
+        for name in ("cell", "far"):
+            c = getattr(self, name)
+            if isinstance(c, bool) or not isinstance(c, int | float) or not math.isfinite(c) or c < 0:
+                raise ValueError(f"{name} = {c!r}: must be a finite distance >= 0 (rad)")
+        if self.far > 0:
+            _check_positive("recovery", self.recovery, 2)
 
     @classmethod
     def levant(cls, lipschitz: tuple[float, float, float], **kwargs: Any) -> SuperTwistingParams:
@@ -141,9 +159,14 @@ def levant_gains(lipschitz: tuple[float, ...]) -> tuple[tuple[float, float, floa
     ``|q̈|``, ``|q⃛|``, ``|q⁽⁴⁾|`` respectively.
     """
     _check_positive("lipschitz", tuple(lipschitz), 3)
-    lam = tuple(1.5 * math.sqrt(L) for L in lipschitz)
-    alpha = tuple(1.1 * L for L in lipschitz)
+    lam, alpha = zip(*(levant_stage(L) for L in lipschitz), strict=True)
     return lam, alpha  # type: ignore[return-value]
+
+
+def levant_stage(L: float) -> tuple[float, float]:
+    """``(λ, α) = (1.5 √L, 1.1 L)``: Levant's rule for one super-twisting stage whose input's
+    second derivative is bounded by ``L``."""
+    return 1.5 * math.sqrt(L), 1.1 * L
 
 
 @dataclass(frozen=True, slots=True)
@@ -180,7 +203,8 @@ def _frozen(a: np.ndarray) -> np.ndarray:
 
 @njit(cache=True)
 def _st_kernel(xh: np.ndarray, xt: np.ndarray, y: np.ndarray, h: float, lam: np.ndarray, alpha: np.ndarray,
-               eps1: float, eps2: float, implicit: bool, cell: float) -> tuple[np.ndarray, np.ndarray, bool]:
+               eps1: float, eps2: float, implicit: bool, cell: float, far: float, lam_r: float,
+               alpha_r: float) -> tuple[np.ndarray, np.ndarray, bool]:
     """One sample of the three stages for every joint (compiled: ~1 µs instead of ~26 numpy calls).
 
     Stage ``j`` reads the previous stage's ``x̃`` as it was at the start of the step, as in the
@@ -193,7 +217,7 @@ def _st_kernel(xh: np.ndarray, xt: np.ndarray, y: np.ndarray, h: float, lam: np.
     for i in range(n):
         for j in range(3):
             u = y[i] if j == 0 else xt[j - 1, i]  # the cascade of eq. 41: y, x̃2, x̃3
-            hl, c = h * lam[j], h * h * alpha[j]
+            hl, c, a = h * lam[j], h * h * alpha[j], alpha[j]
             if implicit:
                 # Implicit Euler of one stage, s ∈ Sign(e⁺) set-valued at 0:
                 #   x̃⁺ = x̃ + hα s,  x̂⁺ = x̂ + h x̃⁺ + hλ |e⁺|^½ s,  e⁺ = u − x̂⁺
@@ -206,6 +230,9 @@ def _st_kernel(xh: np.ndarray, xt: np.ndarray, y: np.ndarray, h: float, lam: np.
                     # The encoder says only that q lies in its cell [y − cell, y + cell]: a predicted
                     # position inside it is no error (the projection on the cell; cell = 0: none).
                     w -= min(max(w, -cell), cell)
+                    if far > 0.0 and abs(w) > far:
+                        # Sliding lost (a restart, a blow): this sample with the recovery gains.
+                        hl, c, a = h * lam_r, h * h * alpha_r, alpha_r
                 err[j] = abs(w)
                 mx = max(err[j], c)
                 sgn = w / mx
@@ -216,7 +243,7 @@ def _st_kernel(xh: np.ndarray, xt: np.ndarray, y: np.ndarray, h: float, lam: np.
                 sgn = 1.0 if d > 0.0 else (-1.0 if d < 0.0 else 0.0)
                 err[j] = abs(d)
                 dxh[j] = h * xt[j, i] + hl * math.sqrt(err[j]) * sgn
-            dxt[j] = h * alpha[j] * sgn
+            dxt[j] = h * a * sgn
         # Gates of eq. 42: stage 2 runs if |e1| <= ε1, stage 3 if also |e2| <= ε2 (NaN fails both).
         g1 = 1.0 if err[0] <= eps1 else 0.0
         g2 = g1 if err[1] <= eps2 else 0.0
@@ -243,7 +270,8 @@ def estimate(kind: int, c: np.ndarray, X: np.ndarray, y: np.ndarray,
     """
     n = y.shape[0]
     if kind == SUPER_TWISTING:
-        xh, xt, converged = _st_kernel(X[0:3], X[3:6], y, c[0], c[1:4], c[4:7], c[7], c[8], c[9] != 0.0, c[10])
+        xh, xt, converged = _st_kernel(X[0:3], X[3:6], y, c[0], c[1:4], c[4:7], c[7], c[8], c[9] != 0.0, c[10],
+                                       c[12], c[13], c[14])
         out = np.empty((6, n))
         out[0:3], out[3:6] = xh, xt
         if c[11] != 0.0:
@@ -268,9 +296,11 @@ class SuperTwistingObserver:
         self._implicit = params.discretization in ("implicit", "implicit-cell")
         self._cell = params.cell if params.discretization == "implicit-cell" else 0.0
         self._hat = params.output == "hat"
-        #: ``(h, λ1..3, α1..3, ε1, ε2, implicit, cell, hat)`` for :func:`estimate`.
+        cell_form = params.discretization == "implicit-cell" and params.far > 0
+        self._recovery = (params.far, *params.recovery) if cell_form else (0.0, 0.0, 0.0)
+        #: ``(h, λ1..3, α1..3, ε1, ε2, implicit, cell, hat, far, λ1r, α1r)`` for :func:`estimate`.
         self.coefficients = np.array([self.dt, *self._lam, *self._alpha, self._eps1, self._eps2,
-                                      float(self._implicit), self._cell, float(self._hat)])
+                                      float(self._implicit), self._cell, float(self._hat), *self._recovery])
 
     def stacked(self, x: SuperTwistingState) -> np.ndarray:
         """``x`` as the one array :func:`estimate` steps."""
@@ -290,7 +320,7 @@ class SuperTwistingObserver:
         Pure: ``x`` is not touched; the new state's arrays are fresh and read-only.
         """
         xh, xt, converged = _st_kernel(x.xhat, x.xtil, np.asarray(y, float), self.dt, self._lam, self._alpha,
-                                       self._eps1, self._eps2, self._implicit, self._cell)
+                                       self._eps1, self._eps2, self._implicit, self._cell, *self._recovery)
         xh, xt = _frozen(xh), _frozen(xt)
         if self._hat:
             est = Estimate(xh[0], xh[1], xh[2], converged)
