@@ -61,6 +61,8 @@ log = logging.getLogger("teleop.netem")
 SETTINGS = ("delay", "jitter", "loss", "seed")
 #: One direction's own delay (s), or None: ``delay``'s.
 SPLIT = ("delay_forward", "delay_back")
+#: A release held this much less than its scheduled delay counts as early (clock reads, float sums).
+EARLY_TOLERANCE_S = 1e-6
 
 
 def parse_settings(text: str | bytes, current: ChannelParams) -> ChannelParams:
@@ -114,6 +116,10 @@ class Direction:
         # pushes back. Appended and swapped out under _stats_lock, like the hold and age samples.
         self._wake_late: list[float] = []
         self._put: list[float] = []
+        # Per release, the hold beyond the delay its schedule gave it at push (the profile's at that
+        # time, or the constant): jitter and order-keeping add to it, nothing may take from it.
+        self._over: list[float] = []
+        self.early = 0  # releases held less than that delay: none, ever (tests)
         self.undecodable = 0
         # The seqs that reached the proxy and those its configured loss dropped (under _cond): what
         # a soak needs to say where a message the other site missed was lost (shared.transport.seqgaps).
@@ -132,8 +138,9 @@ class Direction:
         with self._cond:
             if header is not None:
                 self.input_seq.see(header.seq)
-            # The header travels with the payload: the release reads its send time without decoding again.
-            if not self.line.push(now, (payload, header)):
+            # The header travels with the payload: the release reads its send time without decoding
+            # again; and the delay the schedule gives it now, to check the release against.
+            if not self.line.push(now, (payload, header, self.line.delay_at(now))):
                 if header is not None:
                     self.loss_seq.add(header.seq)
                 return
@@ -175,11 +182,11 @@ class Direction:
                 due, self._releasing = self.line.pop(now), True
             self._release(due)
 
-    def _release(self, due: list[tuple[float, tuple[bytes, Header | None]]]) -> None:
+    def _release(self, due: list[tuple[float, tuple[bytes, Header | None, float]]]) -> None:
         """Publish what was popped, in order; only one releaser at a time (``_releasing``)."""
         t0 = time.monotonic()
         try:
-            for pushed, (payload, header) in due:
+            for pushed, (payload, header, delay) in due:
                 self._pub.put(payload)
                 hold = time.monotonic() - pushed
                 age = time.time() - header.t_send if header is not None else math.nan
@@ -187,6 +194,9 @@ class Direction:
                     age = None
                 with self._stats_lock:
                     self._holds.append(hold)
+                    self._over.append(hold - delay)
+                    if hold < delay - EARLY_TOLERANCE_S:
+                        self.early += 1
                     if age is None:
                         self.undecodable += 1
                     else:
@@ -212,14 +222,15 @@ class Direction:
         with self._stats_lock:
             holds, ages, self._holds, self._ages = self._holds, self._ages, [], []
             late, put, self._wake_late, self._put = self._wake_late, self._put, [], []
-            undecodable = self.undecodable
+            over, self._over = self._over, []
+            undecodable, early = self.undecodable, self.early
         with self._cond:
             c = self.line.counts
             counts = {"received": c.received, "released": c.released, "dropped": c.dropped, "held": c.held}
             seqs = {"input_seq": self.input_seq.take(), "loss_seq": self.loss_seq.take()}
-        return {**counts, **seqs, "undecodable": undecodable, "window_released": len(holds),
-                "hold_ms": ms_summary(holds), "age_ms": ms_summary(ages), "wake_late_ms": ms_summary(late),
-                "release_ms": ms_summary(put)}
+        return {**counts, **seqs, "undecodable": undecodable, "early": early, "window_released": len(holds),
+                "hold_ms": ms_summary(holds), "over_delay_ms": ms_summary(over), "age_ms": ms_summary(ages),
+                "wake_late_ms": ms_summary(late), "release_ms": ms_summary(put)}
 
 
 class Netem:

@@ -264,6 +264,28 @@ def test_a_delay_profile_from_the_command_line_and_at_run_time(netem: Netem, tmp
     ok, got = get(s, json.dumps({"profile": sine, "delay_forward": None}))
     assert ok and got["profile"] == {**sine, "directions": ["forward", "back"]}, got
     assert get(s, json.dumps({"profile": got["profile"]}))[0]
+    # A ramp from 20 to 300 ms over 1 s, both ways, in real time: order kept, nothing lost, no message
+    # out before the ramp's delay (the profile's time starts when netem applies it, no later than the
+    # reply, and the ramp rises, so T(send − reply) bounds each message's delay from below), and the
+    # proxy's own count of releases held less than their scheduled delay stays 0.
+    ramp = {"kind": "points", "points": [[0.0, 0.02], [1.0, 0.3]], "linear": True}
+    stats, stats_sub = collect_json(s, K.stats("netem"))
+    ok, got = get(s, json.dumps({"profile": ramp}))
+    t_set = time.time()
+    assert ok and got["profile"]["directions"] == ["forward", "back"], got
+    publish_at_1khz(s, 1500, slave_every=1)
+    assert wait_for(lambda: len(link_m) == 1500 and len(link_s) == 1500, 10.0), (len(link_m), len(link_s))
+    for link in (link_m, link_s):
+        got_l = link.drain()
+        assert [peek_header(p).seq for _, p in got_l] == list(range(1500))
+        sent = np.array([peek_header(p).t_send for _, p in got_l])
+        floor_ms = 1e3 * np.interp(sent - t_set, [0.0, 1.0], [0.02, 0.3])
+        assert (ages_ms(got_l) >= floor_ms - 0.5).all(), (ages_ms(got_l) - floor_ms).min()
+    dirs = ("master/state", "slave/state")
+    assert wait_for(lambda: bool(stats) and all(stats[-1][d]["released"] == stats[-1][d]["received"] for d in dirs),
+                    3.0), stats[-1:]
+    assert [stats[-1][d]["early"] for d in dirs] == [0, 0], stats[-1]
+    stats_sub.undeclare()
     for bad, field in [({"kind": "walk"}, "profile.kind"), ({"kind": "sine", "amplitude": -1}, "amplitude"),
                        ({"kind": "trace", "file": "/etc/passwd"}, "profile.kind"), ([1], "profile")]:
         ok, body = get(s, json.dumps({"profile": bad}))

@@ -16,7 +16,6 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-import msgspec
 import numpy as np
 import pytest
 import viser
@@ -33,7 +32,16 @@ from teleop_lab.web.bus import Bus
 from teleop_lab.web.status import status_markdown
 from tests.harness import procs
 from tests.harness.net import free_port, zconf
-from tests.harness.web import FLAGS, Collector, WebStack, chromium_or_skip, fake_proxy, step, wait_for
+from tests.harness.web import (
+    FLAGS,
+    Collector,
+    WebStack,
+    chromium_or_skip,
+    fake_proxy,
+    netem_settings,
+    step,
+    wait_for,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 DELAY_S = 0.25  # the proxy's delay in WebStack (tests/harness/web.py)
@@ -485,12 +493,6 @@ def drag_trace(seen: Collector, keys: Keys, t0: float, t1: float, q_rest, q_rest
     lines.append(f"rest master {np.round(q_rest, 4)}, slave {np.round(q_rest_slave, 4)}; slave holding in {holds} "
                  f"states; times from {t0:.3f} (1 s before the drag); trace in {out}")
     return "\n".join(lines)
-
-
-def netem_settings(session: zenoh.Session, keys: Keys) -> dict:
-    replies = list(session.get(keys.netem_config, timeout=2.0))
-    assert replies and replies[0].ok is not None, replies
-    return msgspec.json.decode(replies[0].ok.payload.to_bytes())
 
 
 # --- the record button: an MCAP record like teleop record's -------------------------------------

@@ -31,7 +31,7 @@ from teleop_lab.shared.transport.keys import Keys
 from teleop_lab.web.status import controller_text, running
 from tests.harness.net import free_port, wait_for
 from tests.harness.stack import DELAY, K, Stack
-from tests.harness.web import Collector, WebStack, step, zconf
+from tests.harness.web import Collector, WebStack, netem_settings, step, zconf
 from tests.harness.web import wait_for as wait_for_what
 
 
@@ -293,9 +293,11 @@ def test_services_switch_controller_and_refuse_a_bad_one(stack: Callable[..., St
 # --- slow: the page's dropdown, over viser's websocket ----------------------------------------
 
 
-def test_page_dropdown_switches_both_sites(tmp_path: Path) -> None:
+def test_page_dropdowns_switch_both_sites_and_set_the_proxys_delay_profile(tmp_path: Path) -> None:
     """Pick ``pd`` in the page's Controller dropdown and Apply: both services report it, and so does
-    the page; an unknown kind is refused in the page and nothing is sent."""
+    the page; an unknown kind is refused in the page and nothing is sent. Then a delay profile
+    through the Network folder: netem reports it and the page shows it; points the page cannot read
+    and points netem refuses change nothing; *constant* ends it."""
     from tests.harness.viser_client import ViserClient
 
     keys = Keys("teleop")
@@ -350,6 +352,34 @@ def test_page_dropdown_switches_both_sites(tmp_path: Path) -> None:
             assert len(configs) == 2 and law("master") == "pd" and law("slave") == "pd"
             assert all(stats[n]["drops"].get("config", 0) == 0 for n in ("master", "slave"))
             step(f"page switched both sites to pd; the services reported it {took:.2f} s after the click")
+
+            kind = client.wait_for("Delay profile", "GuiDropdownMessage")
+            points = client.wait_for("Profile points (s: ms)", "GuiTextMessage")
+            apply_profile = client.wait_for("Apply profile", "GuiButtonMessage")
+            assert tuple(client.props(kind)["options"]) == ("constant", "steps", "ramps", "sine")
+            assert netem_settings(z, keys)["profile"] is None
+            client.set_value(kind, "ramps")
+            client.set_value(points, "0: 300, 2: 500")
+            client.click(apply_profile)
+            ramps = {"kind": "points", "points": [[0.0, 0.3], [2.0, 0.5]], "linear": True,
+                     "directions": ["forward", "back"]}
+            assert wait_for(lambda: netem_settings(z, keys)["profile"] == ramps, 30), netem_settings(z, keys)
+            assert wait_for(page_says("ramps over 300–500 ms"), 10)
+            client.set_value(points, "0: 300, 2")  # not t: ms: the page refuses, nothing is sent
+            client.click(apply_profile)
+            assert wait_for(page_says("profile point '2': must be 't: ms'"), 10)
+            client.set_value(points, "2: 300, 0: 500")  # netem refuses: times must increase
+            client.click(apply_profile)
+            assert wait_for(page_says("must be later than the one before"), 10)
+            assert netem_settings(z, keys)["profile"] == ramps
+            client.set_value(kind, "sine")
+            client.click(apply_profile)  # the page's initial sine: 50 ms at 0.2 Hz around the set delay
+            assert wait_for(lambda: (netem_settings(z, keys)["profile"] or {}).get("kind") == "sine", 30)
+            assert netem_settings(z, keys)["profile"]["amplitude"] == pytest.approx(0.05)
+            client.set_value(kind, "constant")
+            client.click(apply_profile)
+            assert wait_for(lambda: netem_settings(z, keys)["profile"] is None, 30)
+            step("page set, refused and ended a delay profile")
             for s in subs:
                 s.undeclare()
     finally:

@@ -117,6 +117,28 @@ class NetemSettings:
     delay_back_s: float  # T2, slave -> master
 
 
+#: The delay profiles the page can set (a replayed trace is read by netem only at its start).
+PROFILE_KINDS = ("constant", "steps", "ramps", "sine")
+
+
+def parse_profile_points(text: str) -> list[tuple[float, float]]:
+    """``"0: 100, 5: 400"`` as ``[(0.0, 100.0), (5.0, 400.0)]`` (s, ms); ValueError naming the bad item."""
+    pairs = []
+    for item in text.split(","):
+        parts = item.split(":")
+        try:
+            if len(parts) != 2:
+                raise ValueError
+            t, ms = float(parts[0]), float(parts[1])
+            if not (math.isfinite(t) and math.isfinite(ms)):
+                raise ValueError
+        except ValueError:
+            raise ValueError(f"profile point {item.strip()!r}: must be 't: ms' (seconds from now, delay in ms), "
+                             "e.g. '0: 100, 5: 400'") from None
+        pairs.append((t, ms))
+    return pairs
+
+
 class Actions:
     """The operator's actions on the bus.
 
@@ -204,6 +226,41 @@ class Actions:
         if back != delay_ms:  # else "delay" alone: the same both ways
             change["delay_back"] = back / 1e3
         reply = self.bus.netem(change)
+        if not reply.ok:
+            return Notice(False, reply.text)
+        return Notice(True, f"netem now: {format_netem(reply.data)}")
+
+    def netem_profile(self, kind: str, points: str, amplitude_ms: float, frequency_hz: float) -> Notice:
+        """Ask the proxy to vary its delay in time; the reply (or refusal) is the notice.
+
+        Args:
+            kind: ``constant`` (no profile: each direction's set delay), ``steps`` or ``ramps`` (the
+                delay of ``points``, held or linear between them) or ``sine`` (the set delay
+                ``± amplitude_ms`` at ``frequency_hz``).
+            points: ``"t: ms, t: ms, ..."``: seconds from now and the delay then (ms).
+            amplitude_ms, frequency_hz: The sine's.
+
+        The proxy applies it, its time counted from now, to the directions without a delay of their
+        own, and checks it (times increasing, delays within its bound); a refusal changes nothing.
+        """
+        profile: dict | None
+        if kind == "constant":
+            profile = None
+        elif kind == "sine":
+            for name, value, hi, unit in (("amplitude", amplitude_ms, 5000.0, "ms"),
+                                          ("frequency", frequency_hz, 100.0, "Hz")):
+                if not (math.isfinite(value) and 0.0 <= value <= hi):
+                    return Notice(False, f"sine {name} {value:g} {unit}: must be in [0, {hi:g}] {unit}; nothing sent")
+            profile = {"kind": "sine", "amplitude": amplitude_ms / 1e3, "frequency_hz": frequency_hz}
+        elif kind in ("steps", "ramps"):
+            try:
+                pairs = parse_profile_points(points)
+            except ValueError as exc:
+                return Notice(False, f"{exc}; nothing sent")
+            profile = {"kind": "points", "points": [[t, ms / 1e3] for t, ms in pairs], "linear": kind == "ramps"}
+        else:
+            return Notice(False, f"profile {kind!r}: must be one of {', '.join(PROFILE_KINDS)}; nothing sent")
+        reply = self.bus.netem({"profile": profile})
         if not reply.ok:
             return Notice(False, reply.text)
         return Notice(True, f"netem now: {format_netem(reply.data)}")

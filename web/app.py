@@ -36,7 +36,7 @@ from teleop_lab.shared.transport.zenoh_cli import (
 )
 from teleop_lab.web import framing
 from teleop_lab.web import scene as sc
-from teleop_lab.web.actions import OBSERVERS, PRESETS, Actions, Notice, Task
+from teleop_lab.web.actions import OBSERVERS, PRESETS, PROFILE_KINDS, Actions, Notice, Task
 from teleop_lab.web.bus import Bus
 from teleop_lab.web.export import plots_csv, readout, view_png
 from teleop_lab.web.plots import LivePlot, PlotSpec
@@ -71,7 +71,11 @@ HOW = """\
 - **Input**: instead of the gizmo, a preset force on the master's hand: *sine* (the paper's
   Input 1), *random* band-limited with a seed (Input 2), *step*, or *off*. **Let go** = off.
 - **Network**: the proxy's delay each way (master → slave, slave → master: the paper's T1, T2),
-  jitter and loss (both directions). A refused value is shown here and changes nothing.
+  jitter and loss (both directions). *Delay profile*: the delay in time instead of the set one,
+  from the moment you apply it: *steps* or *ramps* through points `t: ms` (seconds from then,
+  delay), or a *sine* of an amplitude around the set delay; *constant* ends it. A direction with
+  a delay of its own (the two delays differ) keeps it. A refused value is shown here and changes
+  nothing.
 - **Slave**: the wall (position along its normal, stiffness) and the velocity estimator.
 - **Run**: *Controller* picks the control law of both sites (*ismc*: the paper's; *ismc-fd*: the
   same fed by finite differences; *pd*, *wave*, *tdpa*: the classic delayed-teleoperation laws);
@@ -318,6 +322,20 @@ class WebApp:
             apply_net.on_click(lambda e: self._show(self.actions.netem(
                 float(self.net_delay.value), float(self.net_jitter.value), float(self.net_loss.value),
                 float(self.net_delay_back.value)), e.client))
+            prof = ch.profile
+            self.net_profile = g.add_dropdown("Delay profile", PROFILE_KINDS, initial_value=prof.kind
+                                              if prof.kind in PROFILE_KINDS else "constant")
+            self.net_points = g.add_text("Profile points (s: ms)", ", ".join(
+                f"{t:g}: {T * 1e3:g}" for t, T in prof.points) or "0: 100, 5: 400, 10: 100")
+            sine = prof.kind == "sine"
+            self.net_sine_amp = g.add_number("Sine amplitude (ms)", round(prof.amplitude * 1e3, 3) if sine else 50.0,
+                                             step=10.0)
+            self.net_sine_freq = g.add_number("Sine frequency (Hz)", float(prof.frequency_hz) if sine else 0.2,
+                                              step=0.05)
+            apply_profile = g.add_button("Apply profile")
+            apply_profile.on_click(lambda e: self._show(self.actions.netem_profile(
+                self.net_profile.value, self.net_points.value, float(self.net_sine_amp.value),
+                float(self.net_sine_freq.value)), e.client))
             if self.clock == "lockstep":
                 self.net_pace = g.add_number("Pace (× real time, 0: unpaced)", 1.0, min=0.0, step=0.5)
                 apply_pace = g.add_button("Apply pace")

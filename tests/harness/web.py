@@ -89,6 +89,13 @@ def fake_proxy(session: zenoh.Session, keys: Keys) -> zenoh.Queryable:
     return session.declare_queryable(keys.netem_config, on_query)
 
 
+def netem_settings(session: zenoh.Session, keys: Keys) -> dict:
+    """The proxy's settings, as its ``netem/config`` answers a query without a payload."""
+    replies = list(session.get(keys.netem_config, timeout=2.0))
+    assert replies and replies[0].ok is not None, replies
+    return json.loads(replies[0].ok.payload.to_bytes())
+
+
 def chromium_or_skip() -> str:
     """Chromium's path; installs Debian's package with the project's script if missing."""
     if not Path(CHROMIUM).exists() and shutil.which("apt-get"):
