@@ -157,9 +157,11 @@ class ObserverConfig:
             ``bounds`` (``λ = 1.5 √L``, ``α = 1.1 L`` per stage,
             :func:`shared.blocks.observer.levant_gains`).
         bounds: ``L1, L2, L3``: the ``|q̈|``, ``|q⃛|``, ``|q⁽⁴⁾|`` the rule's gains are made for
-            (rad/s², rad/s³, rad/s⁴). ``L1`` is chosen per robot as the largest value of a grid
+            (rad/s², rad/s³, rad/s⁴). ``L1`` is chosen per scenario as the largest value of a grid
             whose estimate equals the raw backward difference in at most 3 % of the moving samples
-            (bench/observer_accuracy.py; 10 for the 1-DOF slave, 6 for the 2-DOF one).
+            (bench/observer_accuracy.py: 10 for the 1-DOF slave, 6 for the 2-DOF one, 40 on the coarse
+            encoders of 12 and 13 bits). With 6, the 2-DOF slave's peaks (7-9.6 rad/s²) exceed it: the
+            rule's "bound" is then a gain setting, not a bound of the motion.
         discretization: ``implicit-cell`` (default): each stage's sign solved implicitly, the
             measurement taken as its encoder cell (``Δ/2`` either side,
             ``Δ = 2π / encoder.counts_per_rev``); ``implicit``: the same on the reading itself
