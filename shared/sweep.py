@@ -1,17 +1,18 @@
 """``teleop sweep``: a grid of runs over controllers, delays and seeds, locally or on a Dask cluster.
 
-Controllers × delays × seeds (× jitters, losses, mass mismatches, scenarios) into ``sweep.csv``,
+Controllers × delays × seeds (× T2 delays back, jitters, losses, mass mismatches, scenarios) into ``sweep.csv``,
 ``summary.csv`` (95 % intervals over seeds), ``report.md`` and plots against delay.
 
     teleop sweep --delays 0.1 0.5 2 --controllers ismc pd wave tdpa --seeds 0:30 --out runs/sweep
     teleop sweep --scheduler tcp://HOST:8786 --seeds 0:30 --jitters 0 0.01 --out runs/study
 
 Every run is the in-process loop of :func:`shared.loop.build` on a scenario with only
-``controller``, ``channel.delay``, ``channel.jitter``, ``channel.loss``, ``slave.mass_mismatch``
-and ``seed`` changed (an axis not given stays at the scenario's value). Each ``(scenario,
-controller, mass mismatch, seed)`` also runs at ``T = 0`` without jitter or loss, the delay-free
+``controller``, ``channel.delay`` (``T1``, and ``T2`` unless ``--delays-back`` gives
+``channel.delay_back``), ``channel.jitter``, ``channel.loss``, ``slave.mass_mismatch`` and ``seed``
+changed (an axis not given stays at the scenario's value). Each ``(scenario, controller, mass
+mismatch, seed)`` also runs at ``T = 0`` both ways without jitter or loss, the delay-free
 reference its delayed runs are judged against (:func:`shared.analysis.metrics.reference_error`);
-every delay ``> 0`` runs with every jitter and loss. Metrics per run (``sweep.csv``, one row each,
+every delay ``> 0`` runs with every ``T2``, jitter and loss. Metrics per run (``sweep.csv``, one row each,
 naming all its axes, with its ``status``: ``ok``, ``diverged`` or ``failed``): position RMSE/NRMSE
 against the reference, the tracking error against the delayed master, maximum error, force tracking
 error, position drift, and the channel energy a passivity observer measures
@@ -19,7 +20,7 @@ error, position drift, and the channel energy a passivity observer measures
 seed) the mean, standard deviation and 95 % Student-t interval of each metric over the stable
 seeds (:mod:`shared.analysis.seedstats`); ``report.md`` compares the controllers of each cell and
 says a difference only where their intervals separate. Each run also leaves
-``runs/<controller>_T<delay>[_J<jitter>][_L<loss>][_M<mismatch>]_seed<seed>/record.mcap`` (the
+``runs/<controller>_T<delay>[_B<delay back>][_J<jitter>][_L<loss>][_M<mismatch>]_seed<seed>/record.mcap`` (the
 same record ``teleop experiment`` writes, :mod:`shared.record.experiment_record`, so ``teleop
 report`` judges it by the same code) and that run's ``metrics.json``: the worker returns their
 bytes and this process writes them, so workers need no shared filesystem. Plots
@@ -125,7 +126,8 @@ def run_case(scenario: Scenario, reference: dict[str, np.ndarray] | None = None)
 # --- the grid ------------------------------------------------------------------------------------
 
 # Every axis of a study; a row names all of them. A cell is every axis but the seed.
-AXES = ["scenario", "controller", "delay_s", "jitter_s", "loss", "mass_mismatch", "seed"]
+# delay_s is T1 (master -> slave), delay_back_s T2 (slave -> master: T1 unless --delays-back).
+AXES = ["scenario", "controller", "delay_s", "delay_back_s", "jitter_s", "loss", "mass_mismatch", "seed"]
 CELL = [a for a in AXES if a != "seed"]
 METRICS = ["ref_nrmse", "ref_rmse", "ref_max_error", "tracking_nrmse", "tracking_nrmse_free", "tracking_rmse",
            "tracking_max_error", "force_rmse", "force_nrmse", "transparency_nrmse", "drift", "energy_final",
@@ -148,17 +150,26 @@ class Task:
     jitter: float = 0.0
     loss: float = 0.0
     mass_mismatch: float = 0.0
+    delay_back: float | None = None  # T2 (slave -> master) when not ``delay``; ``delay`` is then T1
+
+    @property
+    def back(self) -> float:
+        """The slave -> master delay ``T2`` (s)."""
+        return self.delay if self.delay_back is None else self.delay_back
 
     @property
     def name(self) -> str:
-        """The run's folder name under ``runs/`` (jitter, loss and mass mismatch only where not 0)."""
+        """The run's folder name under ``runs/`` (T2, jitter, loss and mass mismatch only where given / not 0)."""
+        back = "" if self.delay_back is None else f"_B{self.delay_back:g}"
         extra = "".join(f"_{tag}{v:g}" for tag, v in (("J", self.jitter), ("L", self.loss),
                                                        ("M", self.mass_mismatch)) if v)
-        return f"{self.controller}_T{self.delay:g}{extra}_seed{self.seed}"
+        return f"{self.controller}_T{self.delay:g}{back}{extra}_seed{self.seed}"
 
 
 def _scenario_of(task: Task) -> Scenario:
+    # The sweep's delay is T1 (and T2 unless its own axis gives one), whatever the scenario set per direction.
     over: dict[str, object] = {"controller": task.controller, "channel.delay": task.delay, "seed": task.seed,
+                               "channel.delay_forward": None, "channel.delay_back": task.delay_back,
                                "channel.jitter": task.jitter, "channel.loss": task.loss,
                                "slave.mass_mismatch": task.mass_mismatch}
     if task.duration is not None:
@@ -178,7 +189,7 @@ def _row(task: Task, res: Result) -> dict[str, object]:
 
 
 def _axes(task: Task) -> dict[str, object]:
-    return {"scenario": task.scenario, "controller": task.controller, "delay_s": task.delay,
+    return {"scenario": task.scenario, "controller": task.controller, "delay_s": task.delay, "delay_back_s": task.back,
             "jitter_s": task.jitter, "loss": task.loss, "mass_mismatch": task.mass_mismatch, "seed": task.seed}
 
 
@@ -243,11 +254,13 @@ class Grid:
 
 def make_grid(scenarios: Sequence[str], controllers: Sequence[str], delays: Sequence[float], seeds: Sequence[int],
               duration: float | None = None, jitters: Sequence[float] | None = None,
-              losses: Sequence[float] | None = None, mass_mismatches: Sequence[float] | None = None) -> Grid:
+              losses: Sequence[float] | None = None, mass_mismatches: Sequence[float] | None = None,
+              delays_back: Sequence[float] | None = None) -> Grid:
     """Every case of the axes given (``None``: that axis at the scenario's own value).
 
-    Each ``(scenario, controller, mass mismatch, seed)`` has one reference (``T = 0``, no jitter,
-    no loss); each delay ``> 0`` runs with every jitter and loss.
+    Each ``(scenario, controller, mass mismatch, seed)`` has one reference (``T = 0`` both ways, no
+    jitter, no loss); each delay ``> 0`` runs with every jitter and loss, and, with ``delays_back``,
+    as ``T1`` with each of them as ``T2`` (else ``T2 = T1``).
 
     Raises:
         ScenarioError: A scenario or an axis value the scenario does not accept.
@@ -259,6 +272,7 @@ def make_grid(scenarios: Sequence[str], controllers: Sequence[str], delays: Sequ
         return list(dict.fromkeys(values))
 
     scenarios, controllers, delays, seeds = once(scenarios), once(controllers), once(delays), once(seeds)
+    backs: list[float | None] = [None] if delays_back is None else once(float(b) for b in delays_back)
     for name in scenarios:
         sc = load(name)
         js = once(float(v) for v in (jitters if jitters is not None else [sc.channel.jitter]))
@@ -269,8 +283,8 @@ def make_grid(scenarios: Sequence[str], controllers: Sequence[str], delays: Sequ
                 for s in seeds:
                     ref = Task(name, c, 0.0, int(s), duration, 0.0, 0.0, mm)
                     refs.append(ref)
-                    delayed[ref] = [replace(ref, delay=float(d), jitter=j, loss=lo)
-                                    for d in delays if d > 0 for j in js for lo in ls]
+                    delayed[ref] = [replace(ref, delay=float(d), jitter=j, loss=lo, delay_back=b)
+                                    for d in delays if d > 0 for b in backs for j in js for lo in ls]
     # Every value checked here, once per distinct case but the seed: a bad one fails before anything runs.
     for t in {replace(t, seed=0) for t in [*refs, *(d for v in delayed.values() for d in v)]}:
         _scenario_of(t)
@@ -299,7 +313,7 @@ def run_sweep(grid: Grid, backend: dispatch.Backend, progress: bool = True, reco
     """Run ``grid`` on ``backend``; rows sorted by every axis, whatever order the cases finished in.
 
     With ``record_dir``, each run's ``record.mcap`` and ``metrics.json`` go to
-    ``record_dir/<controller>_T<delay>[_J<jitter>][_L<loss>][_M<mass mismatch>]_seed<seed>/``
+    ``record_dir/<controller>_T<delay>[_B<delay back>][_J<jitter>][_L<loss>][_M<mass mismatch>]_seed<seed>/``
     (``record_dir/<scenario>/...`` when several scenarios ran), written here from the bytes the
     worker returned.
     """
@@ -365,7 +379,7 @@ def run_grid(scenario: str | Sequence[str], controllers: Sequence[str], delays: 
              seeds: Sequence[int], duration: float | None = None, jobs: int | None = None, progress: bool = True,
              record_dir: Path | None = None, *, scheduler: str | None = None,
              jitters: Sequence[float] | None = None, losses: Sequence[float] | None = None,
-             mass_mismatches: Sequence[float] | None = None,
+             mass_mismatches: Sequence[float] | None = None, delays_back: Sequence[float] | None = None,
              timeout: float = CASE_TIMEOUT_S) -> list[dict[str, object]]:
     """All rows of the grid (the ``T = 0`` reference runs included), sorted by every axis.
 
@@ -373,7 +387,7 @@ def run_grid(scenario: str | Sequence[str], controllers: Sequence[str], delays: 
     or ``"local"`` for a ``LocalCluster`` of ``jobs`` processes. See :func:`run_sweep`.
     """
     grid = make_grid([scenario] if isinstance(scenario, str) else scenario, controllers, delays, seeds,
-                     duration, jitters, losses, mass_mismatches)
+                     duration, jitters, losses, mass_mismatches, delays_back)
     backend = open_backend(jobs, scheduler, grid.size)
     try:
         return run_sweep(grid, backend, progress, record_dir, timeout).rows
@@ -477,8 +491,10 @@ def plot(rows: list[dict[str, object]], out: Path, marks: dict[str, float], titl
 
 def _lines(rows: list[dict[str, object]]) -> dict[tuple[str, str, str], list[dict[str, object]]]:
     """The rows of each line of a plot, by (legend label, controller, line style)."""
-    short = {"jitter_s": "jitter", "loss": "loss", "mass_mismatch": "mass mismatch"}
-    varying = [a for a in short if len({r.get(a, 0.0) for r in rows}) > 1]
+    short = {"delay_back_s": "T2", "jitter_s": "jitter", "loss": "loss", "mass_mismatch": "mass mismatch"}
+    # T2 makes lines only when it is an axis of its own (it follows T1 otherwise).
+    asymmetric = any(r.get("delay_back_s", r["delay_s"]) != r["delay_s"] for r in rows)
+    varying = [a for a in short if len({r.get(a, 0.0) for r in rows}) > 1 and (a != "delay_back_s" or asymmetric)]
     combos = sorted({tuple(float(r[a]) for a in varying) for r in rows})  # type: ignore[arg-type]
     styles = ["-", "--", "-.", ":"]
     out: dict[tuple[str, str, str], list[dict[str, object]]] = {}
@@ -576,7 +592,9 @@ def write_report(cells: list[dict[str, object]], path: Path) -> tuple[int, int]:
     body: list[str] = []
     for key, members in groups.items():
         axes = dict(zip([a for a in CELL if a != "controller"], key, strict=True))
-        body += [f"## {axes['scenario']}: T = {axes['delay_s']:g} s, jitter {axes['jitter_s']:g} s, "
+        t = (f"T = {axes['delay_s']:g} s" if axes["delay_back_s"] == axes["delay_s"] else
+             f"T1 = {axes['delay_s']:g} s, T2 = {axes['delay_back_s']:g} s")
+        body += [f"## {axes['scenario']}: {t}, jitter {axes['jitter_s']:g} s, "
                  f"loss {axes['loss']:g}, mass mismatch {axes['mass_mismatch']:g}", ""]
         for c in members:
             body.append(f"- {c['controller']}: {c['stable']} of {c['seeds']} seeds stable"
@@ -609,6 +627,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", nargs="+", default=["0"], metavar="SEED",
                     help="seeds of sensors, channel and random signals, each N or a range A:B (A to B - 1, "
                          "e.g. 0:30); each runs every case (default: 0)")
+    ap.add_argument("--delays-back", nargs="+", metavar="T2",
+                    help="slave -> master delays T2 in s, each with every delay > 0 as T1 (default: T2 = T1)")
     ap.add_argument("--jitters", nargs="+", metavar="S",
                     help="channel jitters in s, each with every delay > 0 (default: the scenario's)")
     ap.add_argument("--losses", nargs="+", metavar="P",
@@ -636,6 +656,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         seeds = parse_seeds(args.seeds)
         jitters = _floats("--jitters", args.jitters, 0.0)
+        backs = _floats("--delays-back", args.delays_back, 0.0)
         losses = _floats("--losses", args.losses, 0.0, 1.0)
         masses = _floats("--mass-mismatches", args.mass_mismatches, -1.0)
         if masses is not None and min(masses) <= -1.0:
@@ -648,7 +669,8 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--jobs {args.jobs}: must be >= 1")
         if why := out_dir_problem(args.out):
             raise ValueError(f"--out {args.out}: {why}")
-        grid = make_grid(args.scenarios, args.controllers, args.delays, seeds, args.duration, jitters, losses, masses)
+        grid = make_grid(args.scenarios, args.controllers, args.delays, seeds, args.duration, jitters, losses, masses,
+                         backs)
         marks = {name: limits(name) for name in args.scenarios}
     except (ValueError, ScenarioError) as exc:  # ScenarioError is a ValueError; named for the reader
         print(f"error: {exc}", file=sys.stderr)
@@ -690,8 +712,8 @@ def main(argv: list[str] | None = None) -> int:
     one = len(args.scenarios) == 1
     summary = {"scenarios": args.scenarios, "marks": marks[args.scenarios[0]] if one else marks,
                "figures": figures[args.scenarios[0]] if one else figures,
-               "records": None if args.no_records else "runs/<controller>_T<delay>[_J..][_L..][_M..]_seed<seed>/"
-                                                       "record.mcap",
+               "records": None if args.no_records else ("runs/<controller>_T<delay>[_B..][_J..][_L..][_M..]_seed"
+                                                        "<seed>/record.mcap"),
                "cases": len(rows), "failed": res.failed, "retried": res.retried,
                "report": {"comparisons": made, "resolved": resolved},
                "ranking_at_largest_delay": {"delay_s": largest, "by": "ref_nrmse", "order": order}}

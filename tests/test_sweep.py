@@ -58,11 +58,29 @@ def test_this_process_and_a_local_cluster_give_byte_identical_csvs(tmp_path: Pat
     # 2 laws x 2 seeds: 4 references, and 4 x 2 jitters delayed runs; every row names every axis.
     assert len(here) == 12 and all(r["status"] == "ok" for r in here)
     header = a[0].decode().splitlines()[0].split(",")
-    assert header == sweep.COLUMNS and header[:7] == sweep.AXES
+    assert header == sweep.COLUMNS and header[:8] == sweep.AXES
     assert {(r["delay_s"], r["jitter_s"]) for r in here} == {(0.0, 0.0), (0.2, 0.0), (0.2, 0.02)}
+    assert all(r["delay_back_s"] == r["delay_s"] for r in here)  # no --delays-back: T2 = T1
     # summary.csv: one row per cell (every axis but the seed), over the 2 seeds.
     summary = a[1].decode().splitlines()
-    assert len(summary) == 1 + 6 and all(line.split(",")[6:8] == ["2", "2"] for line in summary[1:])
+    assert len(summary) == 1 + 6 and all(line.split(",")[7:9] == ["2", "2"] for line in summary[1:])
+
+
+def test_delays_back_is_the_papers_t2_of_each_delayed_run() -> None:
+    """``--delays-back``: each delay > 0 as T1 with each T2; a row is the experiment with
+    ``channel.delay_forward = T1``, ``channel.delay_back = T2`` (the same metrics, exactly)."""
+    from teleop_lab.shared.experiment import run as run_experiment
+    from teleop_lab.shared.scenario import load
+
+    rows = sweep.run_grid("paper-1dof", ["ismc"], [0.2], [0], duration=1.0, jobs=1, progress=False,
+                          delays_back=[0.05, 0.2])
+    assert [(r["delay_s"], r["delay_back_s"]) for r in rows] == [(0.0, 0.0), (0.2, 0.05), (0.2, 0.2)]
+    asym = rows[1]
+    m = run_experiment(scenario=load("paper-1dof", {"duration": 1.0, "seed": 0, "channel.delay_forward": 0.2,
+                                                    "channel.delay_back": 0.05})).metrics
+    for key in ("tracking_nrmse", "tracking_rmse", "force_rmse", "drift", "energy_min"):
+        assert asym[key] == m[key] or (math.isnan(asym[key]) and math.isnan(m[key])), key  # type: ignore[arg-type]
+    assert asym["tracking_nrmse"] != rows[2]["tracking_nrmse"]  # T2 changed the run
 
 
 def test_a_killed_worker_loses_no_case_and_a_raising_case_is_a_failed_row(tmp_path: Path, cluster: Any) -> None:
@@ -176,6 +194,7 @@ def _free_port() -> int:
     (["--losses", "2"], "--losses 2: must be between 0 and 1"),
     (["--jitters", "-0.1"], "--jitters -0.1: must be between 0 and inf"),
     (["--mass-mismatches", "-1"], "--mass-mismatches -1: must exceed -1"),
+    (["--delays-back", "-0.1"], "--delays-back -0.1: must be between 0 and inf"),
     (["--case-timeout", "0"], "--case-timeout 0: must be > 0 s"),
     (["--scheduler", "tcp://127.0.0.1:{port}"], "--scheduler tcp://127.0.0.1:{port}: no Dask scheduler answered"),
     (["--scheduler", "http://127.0.0.1:{port}"], "--scheduler http://127.0.0.1:{port}: not a scheduler address"),
