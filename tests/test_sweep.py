@@ -78,7 +78,7 @@ def test_delays_back_is_the_papers_t2_of_each_delayed_run() -> None:
     asym = rows[1]
     m = run_experiment(scenario=load("paper-1dof", {"duration": 1.0, "seed": 0, "channel.delay_forward": 0.2,
                                                     "channel.delay_back": 0.05})).metrics
-    for key in ("tracking_nrmse", "tracking_rmse", "force_rmse", "drift", "energy_min"):
+    for key in ("tracking_nrmse", "tracking_nrmse_free", "tracking_max_error", "max_torque_slave"):
         assert asym[key] == m[key] or (math.isnan(asym[key]) and math.isnan(m[key])), key  # type: ignore[arg-type]
     assert asym["tracking_nrmse"] != rows[2]["tracking_nrmse"]  # T2 changed the run
 
