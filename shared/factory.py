@@ -85,9 +85,10 @@ def base_dir(scenario: Scenario) -> Path | None:
     return Path(scenario.source).parent if scenario.source else None
 
 
-def make_operator(params: OperatorParams, m: int) -> Operator:
+def make_operator(params: OperatorParams, m: int, joint_task: bool = False,
+                  rest: np.ndarray | None = None) -> Operator:
     try:
-        return Operator(params, m)
+        return Operator(params, m, joint_task, rest)
     except ValueError as exc:
         raise ScenarioError("operator", params.kind, str(exc)) from None
 

@@ -62,10 +62,13 @@ def slave_law(code: int, G: np.ndarray, c: np.ndarray, dt: float, X: np.ndarray,
 
 @njit(cache=True)
 def master_tick(code: int, G: np.ndarray, c: np.ndarray, dt: float, X: np.ndarray, q: np.ndarray, dq: np.ndarray,
-                ddq: np.ndarray, f_h: np.ndarray, M: np.ndarray, nle: np.ndarray, D: np.ndarray, g: np.ndarray,
-                J: np.ndarray, has_remote: bool, r_q: np.ndarray, r_dq: np.ndarray, r_f_e: np.ndarray,
-                r_w: np.ndarray, r_e_in: np.ndarray) -> np.ndarray:
+                ddq: np.ndarray, f_h: np.ndarray, M: np.ndarray, M_plant: np.ndarray, nle: np.ndarray,
+                D: np.ndarray, g: np.ndarray, J: np.ndarray, has_remote: bool, r_q: np.ndarray, r_dq: np.ndarray,
+                r_f_e: np.ndarray, r_w: np.ndarray, r_e_in: np.ndarray) -> np.ndarray:
     """The master's law, then its plant (eq. 1 with ``J^T f_h``) on the same pass ``M, h``.
+
+    ``M_plant`` is the plant's inertia: ``M``, plus the operator's hand mass ``m Jᵀ J`` when the
+    hand is modelled (shared/blocks/operator.py); the law uses ``M``, its model of the master.
 
     The law's state ``X`` is updated in place; everything else comes back in one array
     (:data:`MASTER_FIELDS`, after the header ``(len w, len e_in)``).
@@ -74,7 +77,7 @@ def master_tick(code: int, G: np.ndarray, c: np.ndarray, dt: float, X: np.ndarra
     X1, u, tau_h, tau_f, ddq_ref, tau_port, f_fb, w, e_in, e_out = master_law(
         code, G, c, dt, X, q, dq, ddq, f_h, M, h, g, J, has_remote, r_q, r_dq, r_f_e, r_w, r_e_in)
     X[:] = X1
-    q1, dq1, ddq1 = semi_implicit_euler(M, h, u + tau_h, q, dq, dt)
+    q1, dq1, ddq1 = semi_implicit_euler(M_plant, h, u + tau_h, q, dq, dt)
     head = np.array([float(w.shape[0]), float(e_in.shape[0])])
     return np.concatenate((head, u, tau_h, tau_f, ddq_ref, tau_port, f_fb, w, e_in, e_out, q1, dq1, ddq1))
 

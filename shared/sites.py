@@ -68,8 +68,10 @@ class MasterSite:
         self.controller = make_master_law(scenario, self.robot)
         self.xc = self.controller.initial_state()
         self.plant = Plant(self.robot, scenario.dt)
-        self.operator = make_operator(scenario.operator, m)
         self.x = self.plant.initial_state(np.asarray(cfg.robot.q0) if cfg.robot.q0 else None)
+        # The hand (operator.hand = arm) rests where the end effector starts.
+        rest = robots.dynamics(self.robot, self.x.q, self.x.dq).x.copy()
+        self.operator = make_operator(scenario.operator, m, self.robot.task == "joint", rest)
         self.seq = 0
         self._f_e_d = np.zeros(m)
         self._has_remote = False
@@ -126,7 +128,8 @@ class MasterSite:
             changes["amplitude"] = tuple(cmd.amplitude)
         if not cmd.frequency_hz > 0:
             raise ValueError(f"frequency_hz = {cmd.frequency_hz!r}: must be > 0")
-        self.operator = Operator(dataclasses.replace(self.operator.params, **changes), self.robot.task_dim)
+        op = self.operator
+        self.operator = Operator(dataclasses.replace(op.params, **changes), self.robot.task_dim, op.joint_task, op.rest)
 
     def step(self, t: float) -> MasterState:
         """One tick at site time ``t``: one Pinocchio pass, the operator, then the law and the
@@ -134,8 +137,11 @@ class MasterSite:
         x, law, r = self.x, self.controller, self.robot
         d = robots.dynamics(r, x.q, x.dq)
         f_h = np.asarray(self.operator.force(t, d.x, d.J @ x.dq), float)
-        out = master_tick(law.code, law.G, law.c, self.scenario.dt, self.xc, x.q, x.dq, x.ddq, f_h, d.M, d.nle, r.D,
-                          d.g, d.J, self._has_remote, *self._remote)
+        # The hand's mass moves with the end effector: the plant's, not the law's (it cannot know it).
+        hand = self.operator.hand_inertia(d.J)
+        M_plant = d.M if hand is None else d.M + hand
+        out = master_tick(law.code, law.G, law.c, self.scenario.dt, self.xc, x.q, x.dq, x.ddq, f_h, d.M, M_plant,
+                          d.nle, r.D, d.g, d.J, self._has_remote, *self._remote)
         u, tau_h, tau_f, ddq_ref, tau_port, f_fb, w, e_in, e_out, q1, dq1, ddq1 = self._layout.views(out)
         msg = MasterState(
             seq=self.seq, t_send=t, q=x.q, dq=x.dq, ddq=ddq_ref, tau_h=tau_h, tau_f=tau_f,

@@ -96,6 +96,47 @@ def test_operator_signals() -> None:
     assert coupling.force(0.0, np.array([0.2, 0.1]), np.array([0.0, 1.0])) == pytest.approx([2.0, -1.0])
 
 
+def test_the_arm_passes_the_intended_force_through_the_hands_damper_and_spring() -> None:
+    from teleop_lab.shared.blocks.operator import HandParams
+
+    arm = HandParams(kind="arm")
+    rest = np.array([0.2, 0.3])
+    op = Operator(OperatorParams(kind="step", amplitude=(1.0, -1.0), hand=arm), 2, rest=rest)
+    x, dx = np.array([0.25, 0.3]), np.array([0.1, -0.2])
+    # f_h = f* - b x' - k (x - x_rest), with the cited arm's b = 6.45 N s/m, k = 135 N/m.
+    assert op.force(0.5, x, dx) == pytest.approx([1.0 - 6.45 * 0.1 - 135 * 0.05, -1.0 + 6.45 * 0.2])
+    J = np.array([[0.3, 0.1], [0.0, 0.2]])
+    assert np.allclose(op.hand_inertia(J), 0.554 * J.T @ J)
+    # No arm: the signal itself and no mass; coupling keeps its own spring-damper as the hand's.
+    assert Operator(OperatorParams(kind="step", amplitude=(1.0, -1.0)), 2).hand_inertia(J) is None
+    coupling = Operator(OperatorParams(kind="coupling", target=(0.3, 0.1), hand=arm), 2, rest=rest)
+    assert coupling.force(0.0, x, dx) == pytest.approx(20.0 * (np.array([0.3, 0.1]) - x) - 1.0 * dx)
+    # A joint task space: the hand holds the joint at lever 0.1 m, so k acts as 135 * 0.01 N m/rad.
+    joint = Operator(OperatorParams(kind="off", hand=arm), 1, joint_task=True)
+    assert joint.force(0.0, np.array([0.1]), np.zeros(1)) == pytest.approx([-1.35 * 0.1])
+    assert np.allclose(joint.hand_inertia(np.eye(1)), [[0.554 * 0.01]])
+
+
+def test_an_intended_push_through_the_arm_rests_where_hand_and_master_impedance_balance() -> None:
+    """Eq. 3 at rest in free motion, 1-DOF: K̄_m q = f_h; through the arm f_h = F − k_h q, so
+    q = F / (K̄_m + k_h) (as a pure force source: F / K̄_m). The hand's mass, 9× the master's
+    inertia here, unknown to the master's law, leaves the loop stable."""
+    from teleop_lab.shared.loop import build
+    from teleop_lab.shared.scenario import load
+
+    def rest(hand: str) -> tuple[float, float]:
+        sc = load("paper-1dof", {"duration": 8.0, "channel.delay": 0.0, "wall.enabled": False, "operator.kind": "step",
+                                 "operator.amplitude": [0.2], "operator.hand.kind": hand})
+        loop = build(sc)
+        qs = [loop.step(k * sc.dt)[0].q[0] for k in range(round(sc.duration / sc.dt))]
+        return float(np.mean(qs[-1000:])), float(np.ravel(sc.master.K_bar)[0])
+
+    (q_arm, K_m), (q_force, _) = rest("arm"), rest("none")
+    k_h = 135.0 * 0.1**2
+    assert q_arm == pytest.approx(0.2 / (K_m + k_h), rel=0.02)
+    assert q_force == pytest.approx(0.2 / K_m, rel=0.02)
+
+
 def test_random_signal_is_seeded_band_limited_and_has_the_rms_asked() -> None:
     def signal(seed: int) -> np.ndarray:
         op = Operator(OperatorParams(kind="random", amplitude=(0.3,), frequency_hz=1.0, seed=seed), 1)

@@ -148,3 +148,12 @@ def test_delay_profiles_take_their_shape_and_refuse_what_cannot_be_one() -> None
             profile_from_dict(bad)
     with pytest.raises(ScenarioError, match="channel.profile.kind"):
         load("paper-1dof", {"channel.profile.kind": "walk"})
+
+
+def test_the_operators_hand_is_checked_like_every_field() -> None:
+    assert load("paper-1dof").operator.hand.kind == "none"  # a pure force source unless asked
+    assert load("paper-1dof", {"operator.hand.kind": "arm"}).operator.hand.stiffness == 135.0
+    with pytest.raises(ScenarioError, match=r"operator\.hand\.kind = 'glove': must be one of 'none', 'arm'"):
+        load("paper-1dof", {"operator.hand.kind": "glove"})
+    with pytest.raises(ScenarioError, match=r"operator\.hand\.mass = -1\.0: must be >= 0"):
+        load("paper-1dof", {"operator.hand.mass": -1.0})

@@ -2,6 +2,13 @@
 
 Each signal is a pure function of time and the master's task-space state. ``coupling`` is what the
 web gizmo drives: a spring-damper between the end effector and a target the operator moves.
+
+By default the operator is a pure force source: ``f_h`` is the signal. With ``hand.kind = "arm"``
+the signal is the force the operator *intends*, ``f*``, and it reaches the master through the
+hand's passive impedance, as the two-port analyses of teleoperation (Llewellyn's criterion, eq. 39)
+assume of an operator: ``f_h = f* − b (ẋ) − k (x − x_rest)``, with the hand's mass ``m`` moving
+with the end effector (the master's plant carries ``m Jᵀ J``, :meth:`Operator.hand_inertia`; the
+master's law does not know it).
 """
 
 from __future__ import annotations
@@ -16,6 +23,31 @@ from numba import njit
 from teleop_lab.shared.constraints import Check, NonNeg, Positive
 
 SignalKind = Literal["off", "coupling", "sine", "random", "step", "chirp"]
+
+
+@dataclass(frozen=True)
+class HandParams:
+    """The operator's hand and arm at posture as a mass-damper-spring (``kind = "arm"``).
+
+    The default values are one participant's fit of that model to the arm holding a haptic
+    device in posture, M = 0.554 kg, B = 6.45 N s/m, K = 135 N/m ("Haptic perception of force
+    magnitude and its relation to postural arm dynamics in 3D", Scientific Reports 5, 18004,
+    2015, Fig. 3); the same study and the haptics literature find all three rising with grip
+    force and varying several-fold between people and directions, so they are a setting.
+
+    Attributes:
+        kind: ``none`` (the signal is ``f_h``: a pure force source) or ``arm``.
+        mass, damping, stiffness: Per task axis, in kg, N s/m, N/m. On a joint task space (the
+            1-DOF joint) the hand holds the joint at ``lever`` from its axis, so they act as
+            ``mass lever²`` (kg m²), ``damping lever²`` (N m s/rad), ``stiffness lever²`` (N m/rad).
+        lever: That distance (m).
+    """
+
+    kind: Literal["none", "arm"] = "none"
+    mass: NonNeg = 0.554
+    damping: NonNeg = 6.45
+    stiffness: NonNeg = 135.0
+    lever: Positive = 0.1
 
 
 @dataclass(frozen=True)
@@ -37,6 +69,8 @@ class OperatorParams:
         seed: Seed of the random signal.
         target: Coupling target in task space.
         stiffness, damping: Coupling spring-damper (N/m, N s/m or per radian for the joint).
+        hand: The operator's hand (:class:`HandParams`); with ``arm`` the signal is the intended
+            force and ``coupling`` keeps its own spring-damper as the hand's (only the mass is added).
     """
 
     kind: SignalKind = "off"
@@ -51,15 +85,34 @@ class OperatorParams:
     target: tuple[float, ...] = ()
     stiffness: NonNeg = 20.0
     damping: NonNeg = 1.0
+    hand: HandParams = HandParams()
     components: Annotated[int, Check(ge=1)] = field(default=24, repr=False)
 
 
 class Operator:
-    """``f_h(t, x, ẋ)`` for one :class:`OperatorParams` (pure: no state changes)."""
+    """``f_h(t, x, ẋ)`` for one :class:`OperatorParams` (pure: no state changes).
 
-    def __init__(self, params: OperatorParams, task_dim: int) -> None:
+    Args:
+        params: What the operator does.
+        task_dim: The master's task-space size.
+        joint_task: The task space is the joints' (the hand's values then act at ``hand.lever``).
+        rest: Where the hand's spring is at rest (``hand.kind = "arm"``): the end effector's start.
+    """
+
+    def __init__(self, params: OperatorParams, task_dim: int, joint_task: bool = False,
+                 rest: np.ndarray | None = None) -> None:
         self.params = params
         self.m = task_dim
+        hp = params.hand
+        self.arm = hp.kind == "arm"
+        scale = hp.lever**2 if joint_task else 1.0
+        #: The hand's mass, damping and stiffness in the task space's units (0 without the arm).
+        self.hand_m, self.hand_b, self.hand_k = ((hp.mass * scale, hp.damping * scale, hp.stiffness * scale)
+                                                 if self.arm else (0.0, 0.0, 0.0))
+        self.joint_task = joint_task
+        self.rest = np.zeros(task_dim) if rest is None else np.array(rest, float).reshape(-1)
+        if self.rest.shape != (task_dim,):
+            raise ValueError(f"hand rest = {self.rest.tolist()}: needs {task_dim} components")
         self.A = np.broadcast_to(np.asarray(params.amplitude, float), (task_dim,)).copy()
         phase = np.asarray(params.phase or (0.0,) * task_dim, float)
         self.phase = np.broadcast_to(phase, (task_dim,)).copy()
@@ -78,6 +131,18 @@ class Operator:
         self._zero = np.zeros(task_dim)
 
     def force(self, t: float, x: np.ndarray, dx: np.ndarray) -> np.ndarray:
+        """``f_h`` at the end effector: the signal, through the hand with ``hand.kind = "arm"``."""
+        f = self.signal(t, x, dx)
+        if self.arm and self.params.kind != "coupling":
+            return hand_force(f, x, dx, self.rest, self.hand_b, self.hand_k)
+        return f
+
+    def hand_inertia(self, J: np.ndarray) -> np.ndarray | None:
+        """``m Jᵀ J``: the hand's mass seen in the master's joint space (None without the arm)."""
+        return self.hand_m * (J.T @ J) if self.arm else None
+
+    def signal(self, t: float, x: np.ndarray, dx: np.ndarray) -> np.ndarray:
+        """What the operator does: the force itself, or with the arm the intended force ``f*``."""
         p = self.params
         if p.kind == "off" or t < p.start_s or (p.stop_s > 0.0 and t >= p.stop_s):
             return self._zero
@@ -93,6 +158,12 @@ class Operator:
             rate = (p.frequency_end_hz - p.frequency_hz) / max(p.duration_s, 1e-9)
             return self.A * math.sin(2 * math.pi * (p.frequency_hz * tau + 0.5 * rate * tau * tau))
         return _sum_of_sines(self.A, self._w, self._f, self._phi, tau)
+
+
+def hand_force(f_star: np.ndarray, x: np.ndarray, dx: np.ndarray, rest: np.ndarray, b: float,
+               k: float) -> np.ndarray:
+    """``f_h = f* − b ẋ − k (x − x_rest)``: the intended force through the hand's damper and spring."""
+    return f_star - b * dx - k * (x - rest)
 
 
 @njit(cache=True)
