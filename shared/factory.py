@@ -34,7 +34,7 @@ from teleop_lab.shared.blocks.slave_controller import SlaveISMCParams
 from teleop_lab.shared.robots import Robot
 from teleop_lab.shared.scenario import MatrixSpec, RobotConfig, Scenario, ScenarioError, replace_tables
 
-CONTROLLERS = ("ismc", "ismc-fd", "pd", "wave", "tdpa")
+CONTROLLERS = ("ismc", "ismc-fd", "pd", "pf", "wave", "tdpa")
 
 
 def make_robot(cfg: RobotConfig, where: str, base_dir: Path | None = None) -> Robot:
@@ -150,6 +150,13 @@ def pd_params(scenario: Scenario, n: int) -> pd_controller.PDParams:
     return pd_controller.PDParams(K, B_m, B_s, matrix(m.K_bar, n, "master.K_bar"))
 
 
+def pf_slave_params(scenario: Scenario, n: int) -> pd_controller.PDParams:
+    """``pf``'s slave: the P+d slave on the ismc slave's impedance, ``K = K̄_s``, ``B_s = C̄_s``."""
+    s = scenario.slave
+    K, B_s = matrix(s.K_bar, n, "slave.K_bar"), matrix(s.C_bar, n, "slave.C_bar")
+    return pd_controller.PDParams(K, np.zeros((n, n)), B_s, np.zeros((n, n)))
+
+
 def _master_local(scenario: Scenario, robot: Robot, n: int) -> tuple[np.ndarray, np.ndarray]:
     """The ismc master's spring to home ``K̄_m`` and the damping that brings the master's total to
     ``C̄_m`` (eq. 5's), for the laws that have no impedance controller of their own."""
@@ -186,6 +193,9 @@ def make_master_law(scenario: Scenario, robot: Robot) -> MasterLaw:
     _require_unit_scaling(scenario, n)
     if kind == "pd":
         return pd_controller.PDMaster(robot, pd_params(scenario, n))
+    if kind == "pf":
+        K_home, B_home = _master_local(scenario, robot, n)
+        return pd_controller.PFMaster(robot, B_home, K_home, matrix(cfg.K_f, m, "master.K_f"))
     if kind == "wave":
         return wave_controller.WaveMaster(robot, wave_params(scenario, robot, n))
     if kind == "tdpa":
@@ -207,6 +217,8 @@ def make_slave_law(scenario: Scenario, nominal: Robot) -> SlaveLaw:
     _require_unit_scaling(scenario, n)
     if kind == "pd":
         return pd_controller.PDSlave(nominal, pd_params(scenario, n))
+    if kind == "pf":
+        return pd_controller.PDSlave(nominal, pf_slave_params(scenario, n))
     if kind == "wave":
         return wave_controller.WaveSlave(nominal, wave_params(scenario, nominal, n), dt)
     if kind == "tdpa":
@@ -238,9 +250,10 @@ def delay_profile(scenario: Scenario) -> DelayProfile | None:
 
 
 def force_scale(scenario: Scenario, task_dim: int) -> np.ndarray:
-    """The force reflection a law intends, ``f_fb = −κ f_e^d``: ``K_f`` for ismc (eq. 5), ``I`` for
-    the others (their coupling reflects the slave's force unscaled at rest)."""
-    if scenario.controller in ("ismc", "ismc-fd"):
+    """The force reflection a law intends, ``f_fb = −κ f_e^d``: ``K_f`` for ismc (eq. 5) and pf (which
+    reflects ``f_e`` scaled as ismc does), ``I`` for the others (their coupling reflects the slave's
+    force unscaled at rest)."""
+    if scenario.controller in ("ismc", "ismc-fd", "pf"):
         return matrix(scenario.master.K_f, task_dim, "master.K_f")
     return np.eye(task_dim)
 

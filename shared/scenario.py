@@ -80,7 +80,7 @@ class _Mistakes:
 
 
 #: The control laws (``Scenario.controller``) and the slave's estimators (``ObserverConfig.kind``).
-Controller = Literal["ismc", "ismc-fd", "pd", "wave", "tdpa"]
+Controller = Literal["ismc", "ismc-fd", "pd", "pf", "wave", "tdpa"]
 ObserverKind = Literal["super-twisting", "finite-difference"]
 CONTROLLERS: tuple[str, ...] = typing.get_args(Controller)
 OBSERVER_KINDS: tuple[str, ...] = typing.get_args(ObserverKind)

@@ -34,6 +34,9 @@ def master_law(code: int, G: np.ndarray, c: np.ndarray, dt: float, X: np.ndarray
     if code == pd_controller.CODE:
         return pd_controller.master_step(G, c, dt, X, q, dq, ddq, f_h, M, h, g, J, has_remote, r_q, r_dq, r_f_e,
                                          r_w, r_e_in)
+    if code == pd_controller.CODE_PF:
+        return pd_controller.master_step_pf(G, c, dt, X, q, dq, ddq, f_h, M, h, g, J, has_remote, r_q, r_dq, r_f_e,
+                                            r_w, r_e_in)
     if code == wave_controller.CODE:
         return wave_controller.master_step(G, c, dt, X, q, dq, ddq, f_h, M, h, g, J, has_remote, r_q, r_dq, r_f_e,
                                            r_w, r_e_in)

@@ -69,7 +69,8 @@ if TYPE_CHECKING:
 EXTRA_MASTER = {"tau_port_m": "tau_port", "f_fb": "f_fb", "e_in_m": "e_in", "e_out_m": "e_out"}
 EXTRA_SLAVE = {"tau_port_s": "tau_port", "e_in_s": "e_in", "e_out_s": "e_out"}
 
-COLORS = {"ismc": "tab:red", "ismc-fd": "tab:orange", "pd": "tab:blue", "wave": "tab:green", "tdpa": "tab:purple"}
+COLORS = {"ismc": "tab:red", "ismc-fd": "tab:orange", "pd": "tab:blue", "pf": "tab:cyan", "wave": "tab:green",
+          "tdpa": "tab:purple"}
 
 
 class CompareRecorder(Recorder):

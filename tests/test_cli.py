@@ -235,7 +235,7 @@ def test_a_scenario_with_several_mistakes_reports_them_all_in_one_line(tmp_path:
     assert line.startswith("error: 4 mistakes: ")
     for what in ("slave.K_i[1] = -3.0: must be >= 0", "slave.bogus = 1: unknown key",
                  "channel.loss = 2.0: must be <= 1",
-                 "controller = 'nope': must be one of 'ismc', 'ismc-fd', 'pd', 'wave', 'tdpa'"):
+                 "controller = 'nope': must be one of 'ismc', 'ismc-fd', 'pd', 'pf', 'wave', 'tdpa'"):
         assert what in line, line
     assert not out.exists()
 

@@ -22,10 +22,10 @@ from teleop_lab.shared.sites import SlaveSite
 FREE = {"wall.enabled": False, "duration": 4.0, "channel.delay": 0.05}
 
 # Free-motion NRMSE against the delayed master at T = 50 ms, 4 s of paper-1dof's random force
-# (measured 0.001, 0.003, 0.44, 0.03, 0.07). P+d's is large by design: its damping meets Nuño's
+# (measured 0.001, 0.003, 0.44, 0.22, 0.03, 0.07). P+d's is large by design: its damping meets Nuño's
 # condition for T̄ = 0.5 s, which puts the slave's pole at K/B = √2/(1.2 T̄) ≈ 2.4 rad/s, below
-# the operator's 0.6 Hz band.
-NRMSE_BOUND = {"ismc": 0.02, "ismc-fd": 0.02, "pd": 0.6, "wave": 0.1, "tdpa": 0.15}
+# the operator's 0.6 Hz band; pf's slave is the P+d one on the ismc impedance, K/B = K̄_s/C̄_s.
+NRMSE_BOUND = {"ismc": 0.02, "ismc-fd": 0.02, "pd": 0.6, "pf": 0.3, "wave": 0.1, "tdpa": 0.15}
 
 
 @pytest.fixture(scope="module")

@@ -187,3 +187,25 @@ def test_pd_damping_design_meets_nunos_condition_at_its_bound() -> None:
     p = PDParams(K, B, B, np.zeros((2, 2)))
     assert t_max(p) == pytest.approx(0.6, rel=1e-9)  # 20 % above the design bound, set by joint 1
     assert np.all(4 * np.diag(B) ** 2 > 2 * 0.5**2 * np.diag(K) ** 2)
+
+
+@pytest.mark.parametrize("delay", [0.0, 0.25])
+def test_force_reflecting_pd_reflects_the_contact_force_scaled_by_k_f(delay: float) -> None:
+    """``pf``'s defining property: pushed into a wall and at rest, the operator's force less the
+    master's spring to home is ``K_f`` times the contact force the slave measured (eq. 3's
+    ``K_f``, 1-DOF: ``f_h − K̄_m q_m = K_f f_e``), at T = 0 and under delay."""
+    from teleop_lab.shared import reproduce
+    from teleop_lab.shared.experiment import run
+    from teleop_lab.shared.scenario import load
+
+    base = reproduce.contact_scenario("pf", 50.0, delay, True)
+    sc = load("paper-1dof", {"controller": "pf", "channel.delay": delay, "wall.position": base.wall.position,
+                             "wall.stiffness": 50.0, "operator.kind": "step", "operator.amplitude": [0.5],
+                             "duration": 6.0 + delay})
+    r = run(scenario=sc)
+    assert not r.error
+    s, K_m, K_f = r.series, float(np.ravel(sc.master.K_bar)[0]), float(np.ravel(sc.master.K_f)[0])
+    rest = s["t"] >= sc.duration - 0.5
+    f_h, q_m, f_e = (float(np.mean(s[k][rest, 0])) for k in ("f_h", "q_m", "f_e"))
+    assert f_e > 0.2  # in contact, pressing
+    assert (f_h - K_m * q_m) / f_e == pytest.approx(K_f, rel=0.01)

@@ -326,7 +326,7 @@ def test_page_dropdowns_switch_both_sites_and_set_the_proxys_delay_profile(tmp_p
             client = ViserClient(web.url)
             dropdown = client.wait_for("Controller", "GuiDropdownMessage")
             apply = client.wait_for("Apply (resets the run)", "GuiButtonMessage")
-            assert tuple(client.props(dropdown)["options"]) == ("ismc", "ismc-fd", "pd", "wave", "tdpa")
+            assert tuple(client.props(dropdown)["options"]) == ("ismc", "ismc-fd", "pd", "pf", "wave", "tdpa")
 
             def page_says(text: str) -> Callable[[], bool]:
                 return lambda: any(text in md for md in client.markdown())

@@ -78,7 +78,8 @@ HOW = """\
   nothing.
 - **Slave**: the wall (position along its normal, stiffness) and the velocity estimator.
 - **Run**: *Controller* picks the control law of both sites (*ismc*: the paper's; *ismc-fd*: the
-  same fed by finite differences; *pd*, *wave*, *tdpa*: the classic delayed-teleoperation laws);
+  same fed by finite differences; *pd*, *pf* (force-reflecting PD), *wave*, *tdpa*: the classic
+  delayed-teleoperation laws);
   *Apply* restarts both with it, as a reset does. The labels over the robots show the law each
   site reports it runs. *Reset* restarts master and slave at rest with the operator off. *Record*
   writes an MCAP record of every stream of the run, as `teleop record` does (its path is shown

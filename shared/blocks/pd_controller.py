@@ -15,6 +15,17 @@ Under it the velocities and the position error are bounded and, with ``f_h = f_e
 ``q̇ → 0`` and ``q_m − q_s → 0``. The condition is sufficient, not necessary; the sweep measures
 what happens beyond it.
 
+``pf`` (position–force, the force-reflecting PD; Hokayem & Spong, "Bilateral teleoperation: an
+historical survey", Automatica 42, 2006, Section 3) keeps this slave and replaces the master's
+coupling spring by the slave's measured contact force, scaled as the ismc master scales it:
+
+    τ_m = g_m(q_m) − B_m q̇_m − K̄_m q_m + J_mᵀ (−K_f f_e(t − T))
+
+so at rest in contact ``f_h − K̄_m x_m = K_f f_e``: the force ratio is ``K_f``. Its gains follow a
+stated rule: each site's ismc impedance (``K = K̄_s``, ``B_s = C̄_s``, ``B_m`` = the master's share
+of ``C̄_m``, ``K̄_m``, ``K_f``), so that at ``T = 0`` it meets a wall with the ismc's stiffness.
+Force reflection is not passive under delay: no delay bound is certified.
+
 The term ``−K̄_m q_m`` is not Nuño's: the paper's operator is a force source, and without a spring
 to home a force would drive the master pair away. It is the same spring the ismc master's
 impedance (eq. 5) has, a passive local element, so it leaves the proof intact (its potential
@@ -102,6 +113,36 @@ def master_step(G: np.ndarray, c: np.ndarray, dt: float, X: np.ndarray, q: np.nd
     u, tau_port = _pd_kernel(G[0], G[1], G[2], q, dq, q_s, g, has_remote)
     return (X, u, mtv(J, f_h), np.zeros(q.shape[0]), ddq.copy(), tau_port, task_force(J, tau_port), np.zeros(0),
             np.zeros(0), np.zeros(0))
+
+
+CODE_PF = 4
+
+
+class PFMaster:
+    """Master side of ``pf``: stateless. ``G = (B_m, K̄_m, K_f)`` (``K_f`` task-space, m × m)."""
+
+    code = CODE_PF
+
+    def __init__(self, robot: Robot, B_m: np.ndarray, K_home: np.ndarray, K_f: np.ndarray) -> None:
+        self.robot = robot
+        self.G = gain_stack([B_m, K_home, K_f])
+        self.c = np.zeros(0)
+
+    def initial_state(self) -> np.ndarray:
+        return np.zeros((0, self.robot.n))
+
+
+@njit(cache=True)
+def master_step_pf(G: np.ndarray, c: np.ndarray, dt: float, X: np.ndarray, q: np.ndarray, dq: np.ndarray,
+                   ddq: np.ndarray, f_h: np.ndarray, M: np.ndarray, h: np.ndarray, g: np.ndarray, J: np.ndarray,
+                   has_remote: bool, r_q: np.ndarray, r_dq: np.ndarray, r_f_e: np.ndarray, r_w: np.ndarray,
+                   r_e_in: np.ndarray) -> MASTER_OUT:
+    n, m = q.shape[0], J.shape[0]
+    # The reflected force −K_f f_e(t − T), the newest slave message's (none before the first).
+    f_fb = -mv(G[2, :m, :m], r_f_e) if has_remote else np.zeros(m)
+    tau_port = mtv(J, f_fb)
+    u = g + tau_port - mv(G[0, :n, :n], dq) - mv(G[1, :n, :n], q)
+    return (X, u, mtv(J, f_h), np.zeros(n), ddq.copy(), tau_port, f_fb, np.zeros(0), np.zeros(0), np.zeros(0))
 
 
 class PDSlave:
