@@ -168,9 +168,17 @@ def _master_local(scenario: Scenario, robot: Robot, n: int) -> tuple[np.ndarray,
 def wave_params(scenario: Scenario, robot: Robot, n: int) -> wave_controller.WaveParams:
     c, s = scenario.wave, scenario.slave
     K_home, B_home = _master_local(scenario, robot, n)
-    return wave_controller.WaveParams(
-        np.diag(_diag(c.b, s.C_bar, n, "wave.b")).copy(), np.diag(_diag(c.K_s, s.K_bar, n, "wave.K_s")).copy(),
-        np.diag(_diag(c.B_s, s.C_bar, n, "wave.B_s")).copy(), np.diag(K_home).copy(), np.diag(B_home).copy())
+    K_s = np.diag(_diag(c.K_s, s.K_bar, n, "wave.K_s")).copy()
+    B_s = np.diag(_diag(c.B_s, s.C_bar, n, "wave.B_s")).copy()
+    if c.drift_rate != ():
+        lam = np.diag(matrix(c.drift_rate, n, "wave.drift_rate")).copy()
+    elif np.all(B_s > 0):
+        lam = wave_controller.drift_rate(K_s, B_s)
+    else:
+        raise ScenarioError("wave.drift_rate", [], "its default 2 K_s / B_s needs wave.B_s > 0: set the rate "
+                            "(1/s; 0: no drift compensation)")
+    return wave_controller.WaveParams(np.diag(_diag(c.b, s.C_bar, n, "wave.b")).copy(), K_s, B_s,
+                                      np.diag(K_home).copy(), np.diag(B_home).copy(), lam)
 
 
 def tdpa_params(scenario: Scenario, robot: Robot, n: int, side: str) -> tdpa_controller.TDPAParams:

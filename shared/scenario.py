@@ -219,11 +219,15 @@ class WaveConfig:
     Attributes:
         b: Wave impedance; empty: the slave's ``C_bar`` (matched to the slave's damping).
         K_s, B_s: The slave's local PD on the velocity the waves command; empty: ``K_bar``, ``C_bar``.
+        drift_rate: The drift compensation's rate ``λ`` (1/s, ≥ 0; 0 is the plain scheme); empty:
+            ``2 K_s / B_s`` per joint (:func:`shared.blocks.wave_controller.drift_rate` states the
+            rule; 20 1/s on the paper's 1-DOF slave).
     """
 
     b: OptionalMatrix = ()
     K_s: OptionalMatrix = ()
     B_s: OptionalMatrix = ()
+    drift_rate: OptionalMatrix = ()
 
 
 @dataclass(frozen=True)

@@ -61,18 +61,33 @@ def test_wave_and_tdpa_channels_are_passive_and_the_ismc_master_feels_no_drag(
     assert free_runs["ismc"].metrics["force_rmse"] < 1e-2
 
 
+@pytest.mark.parametrize("scenario", ["paper-1dof", "paper-2dof-random"])
+def test_wave_drift_compensation_takes_out_nine_tenths_of_the_drift_at_two_seconds(scenario: str) -> None:
+    """Free motion, T = 2 s, 15 s: the default drift correction (λ = 2 K_s / B_s) leaves at most a
+    tenth of the plain scheme's drift (λ = 0), and the channel stays passive (measured: 0.067 to
+    0.0015 rad on paper-1dof, 0.27 to 0.0097 rad on paper-2dof-random)."""
+    base = {"controller": "wave", "channel.delay": 2.0, "wall.enabled": False, "duration": 15.0}
+    plain = sweep.run_case(load(scenario, {**base, "wave.drift_rate": [0.0]})).metrics
+    corrected = sweep.run_case(load(scenario, base)).metrics
+    print(scenario, plain["drift"], corrected["drift"])
+    assert plain["drift"] > 0.05  # rad: there is a drift to take out
+    assert corrected["drift"] <= 0.1 * plain["drift"]
+    assert corrected["energy_min"] >= -1e-9 and plain["energy_min"] >= -1e-9
+
+
 def test_ismc_fd_uses_finite_differences_whatever_the_observer_setting() -> None:
     site = SlaveSite(load("paper-1dof", {"controller": "ismc-fd", "observer.kind": "super-twisting"}))
     assert type(site.estimator).__name__ == "FiniteDifferenceEstimator"
 
 
 # At T = 2 s (paper-1dof, 8 s, with its wall), by position NRMSE against each law's own delay-free run.
-# Measured: ismc 0.001 first by two orders of magnitude (its master feels the slave only through f_e,
-# so its free motion does not depend on T); then pd 0.46, wave 0.48, tdpa 0.50, close together: for
-# the coupled laws the delay changes what the operator's force does to the master, and the slave
-# follows that changed motion. Their order among themselves is not robust (a 12 s run gave tdpa 0.54,
-# wave 0.64, pd 0.78), so it is not asserted; their spread is. By the channel energy the ranking is
-# sharp: pd, beyond its design bound T̄ = 0.5 s, is the only one whose channel makes energy.
+# Measured: ismc 0.0008 first by two orders of magnitude (its master feels the slave only through f_e,
+# so its free motion does not depend on T); then wave 0.069, whose drift compensation keeps the slave
+# on the master (0.48 without it); then pd 0.47 and tdpa 0.68, within 2x of each other: for the
+# coupled laws the delay changes what the operator's force does to the master, and the slave follows
+# that changed motion (their order is not robust: a 12 s run had them the other way round, so it is
+# not asserted). By the channel energy the ranking is sharp: pd, beyond its design bound
+# T̄ = 0.5 s, is the only one whose channel makes energy.
 COUPLED = ["pd", "wave", "tdpa"]
 
 
@@ -87,9 +102,10 @@ def test_sweep_ranking_at_a_large_delay(grid_2s: list[dict[str, object]]) -> Non
     print(order, energy)
     assert all(r["stable"] for r in grid_2s)
     assert order[0][0] == "ismc" and order[0][1] < 0.02
-    rest = [v for _, v in order[1:]]
     assert {c for c, _ in order[1:]} == set(COUPLED)
-    assert min(rest) > 0.2 and max(rest) < 2.0 * min(rest)
+    assert order[1][0] == "wave" and order[1][1] < 0.2
+    rest = [v for c, v in order[2:]]
+    assert min(rest) > 2.0 * order[1][1] and max(rest) < 2.0 * min(rest)
     assert energy["pd"] < -0.05  # J: the delayed P coupling generates energy
     assert energy["wave"] > -1e-4 and energy["tdpa"] > -1e-4  # passive by construction / by the PCs
     assert energy["ismc"] > -0.02

@@ -172,10 +172,67 @@ def test_wave_transform_is_lossless_and_the_slave_pd_is_solved_exactly() -> None
     # Master port: F_m q̇_m = ½ (u_m² − v_m²), the power the waves carry in (Niemeyer & Slotine).
     assert F_m[0] * dq_m[0] == pytest.approx(0.5 * (u_m[0] ** 2 - v_m[0] ** 2))
     x0, y, dq, u_s = np.array([0.1]), np.array([0.05]), np.array([0.3]), np.array([0.4])
-    _, F_s, v_s, x_sd = _wave_slave_kernel(b, K_s, B_s, DT, x0, y, dq, u_s, z)
+    # λ = 0: the plain scheme (the wave arrives unchanged, the budget stays empty).
+    _, F_s, v_s, x_sd, E = _wave_slave_kernel(b, K_s, B_s, z, DT, x0, z, y, dq, u_s, np.array([0.7]), z)
     xd = (x_sd - x0) / DT
     assert F_s[0] == pytest.approx(K_s[0] * (x_sd[0] - y[0]) + B_s[0] * (xd[0] - dq[0]))  # the implicit PD
     assert F_s[0] * xd[0] == pytest.approx(0.5 * (u_s[0] ** 2 - v_s[0] ** 2))  # slave port, same identity
+    assert E[0] == 0.0
+
+
+def test_wave_channel_holds_exactly_what_entered_and_its_drift_correction_only_dissipates() -> None:
+    """The two wave kernels through a pure delay of ``N`` samples, each port driven by random
+    motion, the slave corrected towards random master positions: at every sample the energy that
+    entered the channel, ``Σ Ts (F_m q̇_m − F_s ẋ_sd)``, equals the waves in flight,
+    ``½ Ts Σ (u² + v²)``, plus the correction's budget ``E ≥ 0`` (what it dissipated and has not
+    spent), to rounding; the correction both dissipated and spent."""
+    from collections import deque
+
+    from teleop_lab.shared.blocks.wave_controller import _wave_master_kernel, _wave_slave_kernel
+
+    rng = np.random.default_rng(4)
+    b, K_s, B_s, lam = np.array([0.15, 0.4]), np.array([1.5, 3.0]), np.array([0.15, 0.3]), np.array([20.0, 20.0])
+    z, N = np.zeros(2), 37
+    u_line, v_line = deque([z] * N), deque([z] * N)
+    x_sd, E, entered = z.copy(), z.copy(), 0.0
+    spent = gained = 0
+    for k in range(3000):
+        dq_m = rng.normal(0.0, 1.0, 2)
+        _, tau_m, u_m = _wave_master_kernel(b, z, z, z, dq_m, v_line.popleft(), z)
+        y, dq, x_md = rng.normal(0.0, 0.2, 2), rng.normal(0.0, 1.0, 2), rng.normal(0.0, 0.3, 2)
+        _, F_s, v_s, x_sd1, E1 = _wave_slave_kernel(b, K_s, B_s, lam, DT, x_sd, E, y, dq, u_line.popleft(), x_md, z)
+        entered += DT * float(np.sum(-tau_m * dq_m - F_s * (x_sd1 - x_sd) / DT))
+        spent, gained = spent + int(np.any(E1 < E)), gained + int(np.any(E1 > E))
+        x_sd, E = x_sd1, E1
+        u_line.append(u_m)
+        v_line.append(v_s)
+        assert np.all(E >= 0.0)
+        if k % 20 == 0:
+            in_flight = 0.5 * DT * (sum(float(np.sum(u ** 2)) for u in u_line)
+                                    + sum(float(np.sum(v ** 2)) for v in v_line))
+            assert entered == pytest.approx(in_flight + float(np.sum(E)), rel=1e-9, abs=1e-12)
+    assert spent > 100 and gained > 100
+
+
+def test_drift_rates_default_rule_puts_the_waves_drift_near_the_ismc_bandwidth() -> None:
+    """The default ``λ = 2 K_s / B_s``: the correction and the slave PD in series have a −3 dB
+    bandwidth within 20 % of ``K_s / B_s`` (the ismc target impedance's, for the default gains);
+    ``λ = K_s / B_s`` would not be."""
+    from teleop_lab.shared.blocks.wave_controller import cascade_bandwidth, drift_rate
+    from teleop_lab.shared.factory import wave_params
+    from teleop_lab.shared.robots import one_dof
+    from teleop_lab.shared.scenario import load
+
+    sc = load("paper-1dof")
+    p = wave_params(sc, one_dof(), 1)
+    a = float(p.K_s[0] / p.B_s[0])
+    assert a == pytest.approx(float(np.ravel(sc.slave.K_bar)[0]) / float(np.ravel(sc.slave.C_bar)[0]))
+    assert float(p.lam[0]) == pytest.approx(2 * a) and np.allclose(drift_rate(p.K_s, p.B_s), p.lam)
+    assert 0.8 * a <= cascade_bandwidth(float(p.lam[0]), a) <= a
+    assert cascade_bandwidth(a, a) < 0.8 * a
+    # The bandwidth: the gain of λ a / ((jω + λ)(jω + a)) there is 1/√2.
+    w = cascade_bandwidth(float(p.lam[0]), a)
+    assert abs(p.lam[0] * a / ((1j * w + p.lam[0]) * (1j * w + a))) == pytest.approx(2 ** -0.5, rel=1e-12)
 
 
 def test_pd_damping_design_meets_nunos_condition_at_its_bound() -> None:

@@ -150,6 +150,20 @@ def test_delay_profiles_take_their_shape_and_refuse_what_cannot_be_one() -> None
         load("paper-1dof", {"channel.profile.kind": "walk"})
 
 
+def test_the_waves_drift_rate_is_checked_by_name() -> None:
+    from teleop_lab.shared.sites import SlaveSite
+
+    def slave(**overrides: object) -> SlaveSite:
+        return SlaveSite(load("paper-1dof", {"controller": "wave", **overrides}))
+
+    assert slave().controller.c[-1] == pytest.approx(2 * 1.5 / 0.15)  # 2 K_s / B_s unless set
+    assert slave(**{"wave.drift_rate": [0.0]}).controller.c[-1] == 0.0
+    with pytest.raises(ScenarioError, match=r"wave\.drift_rate\[0\] = -1\.0: must be >= 0"):
+        slave(**{"wave.drift_rate": [-1.0]})
+    with pytest.raises(ScenarioError, match=r"wave\.drift_rate = \[\]: its default 2 K_s / B_s needs wave\.B_s > 0"):
+        slave(**{"wave.B_s": [0.0]})
+
+
 def test_the_operators_hand_is_checked_like_every_field() -> None:
     assert load("paper-1dof").operator.hand.kind == "none"  # a pure force source unless asked
     assert load("paper-1dof", {"operator.hand.kind": "arm"}).operator.hand.stiffness == 135.0

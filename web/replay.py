@@ -52,6 +52,11 @@ class ReplayPanel:
         self.clock: dict[str, Any] = {}
         self._seen = -math.inf  # arrival (monotonic) of the clock last shown
         self._user_until = 0.0  # the slider follows the clock again after this (monotonic)
+        # The value this page last gave the slider. viser sets a person's value on the handle before
+        # it runs _on_slider, so a slider that differs from it was moved by a person: the UI thread
+        # leaves it alone, or it would put the clock's position back before the callback reads it
+        # and the seek would go to where the clock was.
+        self._shown = 0.0
 
     # --- GUI callbacks: validate and put, nothing else ----------------------------------------
 
@@ -59,7 +64,8 @@ class ReplayPanel:
         if event.client is None:  # the UI thread moving the slider to the clock, not a person
             return
         self._user_until = time.monotonic() + 0.5  # let the player's clock catch up with the seek
-        self.bus.replay_control({"seek": float(self.slider.value)})
+        self._shown = float(self.slider.value)
+        self.bus.replay_control({"seek": self._shown})
         self.jumps += 1
 
     def _on_play(self, _: viser.GuiEvent) -> None:
@@ -99,8 +105,10 @@ class ReplayPanel:
         top = max(math.ceil(duration * 100.0) / 100.0, 0.01)
         if self.slider.max != top:
             self.slider.max = top
-        if now >= self._user_until and abs(float(self.slider.value) - t) >= 0.01:
-            self.slider.value = round(min(t, top), 2)
+        value = float(self.slider.value)
+        if now >= self._user_until and value == self._shown and abs(value - t) >= 0.01:
+            self._shown = round(min(t, top), 2)
+            self.slider.value = self._shown
         label = "Pause" if playing else "Play"
         if self.play_button.label != label:
             self.play_button.label = label

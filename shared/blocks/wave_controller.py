@@ -19,6 +19,26 @@ which is implicit in ``F_s`` (``ẋ_sd`` depends on it); at the sample ``Ts`` wi
 ``x_sd = x_sd⁻ + Ts ẋ_sd`` it solves in closed form: with ``G = K_s Ts + B_s`` and
 ``A = K_s (x_sd⁻ − q_s) − B_s q̇_s``, ``F_s = (b A + G √(2b) u_s) / (b + G)``.
 
+Wave variables send velocities, so the slave's commanded position drifts from the master's by
+``∫ (F_m(t − T) − F_s) / b dt``. Drift compensation in the manner of Niemeyer & Slotine (IJRR 2004,
+their drift correction: modify the incoming wave, within what passivity allows): the master's
+message carries its position, so the slave knows ``Δ = x_sd − q_m(t − T)``, and it replaces the
+incoming wave by the one that would also steer ``x_sd`` back at the rate ``λ``,
+
+    u_c = u_s − λ √(b/2) Δ          (then ``ẋ_sd`` loses ``λ Δ``),
+
+within an energy budget ``E`` (per joint, starting at 0): the wave power that reaches the slave is
+``½ u_s'²``, so a ``u_s'`` smaller than ``u_s`` dissipates ``½ (u_s² − u_s'²) Ts``, which is added to
+``E``; a larger one is allowed only as far as ``E`` pays for it:
+
+    u_c² ≤ u_s²:  u_s' = u_c,                                  E⁺ = E + ½ (u_s² − u_c²) Ts
+    else:         u_s' = sgn(u_c) √(min(u_c², u_s² + 2E/Ts)),  E⁺ = E − ½ (u_s'² − u_s²) Ts
+
+so ``Σ ½ (u_s² − u_s'²) Ts = E ≥ 0`` at every sample: the correction never makes energy, and the
+channel's energy is what the plain scheme stores plus ``E`` (:func:`drift_corrected_wave`).
+It steers while a wave arrives, and at rest spends what it dissipated while moving; ``λ = 0`` is
+the plain scheme.
+
 The master also has ``−K̄_m q_m − B_loc q̇_m`` (the ismc master's spring to home and damping,
 ``B_loc = C̄_m − D_m`` so the master's total damping is eq. 5's): local and passive.
 Gains are diagonal (one wave pair per joint); ``K_p = I`` (no position scaling).
@@ -44,6 +64,7 @@ class WaveParams:
         b: Wave impedance.
         K_s, B_s: The slave's local PD.
         K_home, B_home: The master's local spring to home and damping.
+        lam: The drift correction's rate ``λ`` (1/s, 0: none).
     """
 
     b: np.ndarray
@@ -51,13 +72,15 @@ class WaveParams:
     B_s: np.ndarray
     K_home: np.ndarray
     B_home: np.ndarray
+    lam: np.ndarray
 
 
 @dataclass(frozen=True, slots=True)
 class WaveSlaveState:
-    """``x_sd``: the position the waves have commanded so far."""
+    """``x_sd``: the position the waves have commanded so far; ``E``: the drift correction's budget."""
 
     x_sd: np.ndarray
+    E: np.ndarray
 
 
 @njit(cache=True)
@@ -74,12 +97,48 @@ def _wave_master_kernel(b: np.ndarray, K_home: np.ndarray, B_home: np.ndarray, q
     return u, tau_port, w
 
 
+def drift_rate(K_s: np.ndarray, B_s: np.ndarray) -> np.ndarray:
+    """The drift correction's default rate, ``λ = 2 K_s / B_s`` per joint.
+
+    The rule: a drift of the slave's position decays through two first-order lags in series, the
+    correction's (``λ``) and the slave PD's following ``x_sd`` (``K_s / B_s``, its dominant pole for
+    a light arm); with ``λ = 2 K_s / B_s`` the pair has the −3 dB bandwidth ``0.84 K_s / B_s``,
+    within 20 % of the bandwidth the ismc slave's target impedance gives its position error,
+    ``K̄_s / C̄_s`` (the defaults ``K_s = K̄_s``, ``B_s = C̄_s``), where ``λ = K_s / B_s`` would give
+    0.64 of it. Faster buys little more (``cascade_bandwidth``: 0.91 at 3×, 1 only in the limit).
+    """
+    return 2.0 * np.asarray(K_s, float) / np.asarray(B_s, float)
+
+
+def cascade_bandwidth(lam: float, a: float) -> float:
+    """The −3 dB frequency (rad/s) of ``λ a / ((s + λ)(s + a))``: where ``(ω² + λ²)(ω² + a²) = 2 λ² a²``."""
+    p = lam * lam + a * a
+    return float(np.sqrt((-p + np.sqrt(p * p + 4.0 * lam * lam * a * a)) / 2.0))
+
+
 @njit(cache=True)
-def _wave_slave_kernel(b: np.ndarray, K_s: np.ndarray, B_s: np.ndarray, dt: float, x_sd0: np.ndarray, y: np.ndarray,
-                       dq: np.ndarray, u_s: np.ndarray, g: np.ndarray,
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def drift_corrected_wave(u_s: float, drift: float, lam: float, b: float, E: float, dt: float
+                         ) -> tuple[float, float]:
+    """The incoming wave after drift compensation and the budget after it, ``(u_s', E⁺)`` (module
+    docstring): ``u_c = u_s − λ √(b/2) Δ``, taken where it carries no more energy than ``u_s``, and
+    beyond that only as far as ``E`` pays."""
+    u_c = u_s - lam * np.sqrt(0.5 * b) * drift
+    if u_c * u_c <= u_s * u_s:
+        return u_c, E + 0.5 * (u_s * u_s - u_c * u_c) * dt
+    u2 = min(u_c * u_c, u_s * u_s + 2.0 * E / dt)
+    return np.copysign(np.sqrt(u2), u_c), max(E - 0.5 * (u2 - u_s * u_s) * dt, 0.0)
+
+
+@njit(cache=True)
+def _wave_slave_kernel(b: np.ndarray, K_s: np.ndarray, B_s: np.ndarray, lam: np.ndarray, dt: float,
+                       x_sd0: np.ndarray, E0: np.ndarray, y: np.ndarray, dq: np.ndarray, u_in: np.ndarray,
+                       x_md: np.ndarray, g: np.ndarray
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     n = y.shape[0]
     u, F, v, x_sd = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    u_s, E = np.empty(n), np.empty(n)
+    for i in range(n):
+        u_s[i], E[i] = drift_corrected_wave(u_in[i], x_sd0[i] - x_md[i], lam[i], b[i], E0[i], dt)
     for i in range(n):
         r = np.sqrt(2.0 * b[i])
         G = K_s[i] * dt + B_s[i]
@@ -89,15 +148,15 @@ def _wave_slave_kernel(b: np.ndarray, K_s: np.ndarray, B_s: np.ndarray, dt: floa
         x_sd[i] = x_sd0[i] + dt * xd
         v[i] = u_s[i] - 2.0 * F[i] / r  # v_s = u_s − √(2/b) F_s
         u[i] = g[i] + F[i]
-    return u, F, v, x_sd
+    return u, F, v, x_sd, E
 
 
 CODE = 2
 
 
 def _vector_gains(p: WaveParams) -> np.ndarray:
-    # c = (b, K_s, B_s, K̄_m, B_home), n entries each.
-    return np.concatenate([p.b, p.K_s, p.B_s, p.K_home, p.B_home]).astype(float)
+    # c = (b, K_s, B_s, K̄_m, B_home, λ), n entries each.
+    return np.concatenate([p.b, p.K_s, p.B_s, p.K_home, p.B_home, p.lam]).astype(float)
 
 
 class WaveMaster:
@@ -127,7 +186,7 @@ def master_step(G: np.ndarray, c: np.ndarray, dt: float, X: np.ndarray, q: np.nd
 
 
 class WaveSlave:
-    """Slave side: the state is the commanded position ``X = (x_sd,)``."""
+    """Slave side: the state is the commanded position and the drift correction's budget, ``X = (x_sd, E)``."""
 
     code = CODE
 
@@ -137,11 +196,12 @@ class WaveSlave:
         self.c = _vector_gains(params)
 
     def initial_state(self, y: np.ndarray) -> np.ndarray:
-        return np.array(y, float).reshape(1, -1)
+        return np.stack([np.array(y, float), np.zeros(len(y))])
 
     def restart(self, X: np.ndarray, y: np.ndarray) -> np.ndarray:
-        # After a hold the slave restarts from where it stands, not where the waves had left it.
-        return np.array(y, float).reshape(1, -1)
+        # After a hold the slave restarts from where it stands, not where the waves had left it,
+        # with an empty budget (what the correction dissipated before the hold is not spent after).
+        return self.initial_state(y)
 
 
 @njit(cache=True)
@@ -151,7 +211,10 @@ def slave_step(G: np.ndarray, c: np.ndarray, dt: float, X: np.ndarray, y: np.nda
                r_ddq: np.ndarray, r_tau_h: np.ndarray, r_tau_f: np.ndarray) -> SLAVE_OUT:
     n = y.shape[0]
     u_s = r_w if r_w.shape[0] else np.zeros(n)
-    u, F, v, x_sd = _wave_slave_kernel(c[0:n], c[n:2 * n], c[2 * n:3 * n], dt, X[0], y, dq, u_s, g)
+    # Without a wave there is nothing to correct (u_s' = 0 whatever Δ): r_q is then unused.
+    x_md = r_q if r_q.shape[0] == n else X[0]
+    u, F, v, x_sd, E = _wave_slave_kernel(c[0:n], c[n:2 * n], c[2 * n:3 * n], c[5 * n:6 * n], dt, X[0], X[1], y,
+                                          dq, u_s, x_md, g)
     X1 = np.empty_like(X)
-    X1[0] = x_sd
+    X1[0], X1[1] = x_sd, E
     return X1, u, x_sd, F, np.zeros(n), np.zeros(n), v, np.zeros(0), np.zeros(0)
