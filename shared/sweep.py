@@ -1,6 +1,7 @@
 """``teleop sweep``: a grid of runs over controllers, delays and seeds, locally or on a Dask cluster.
 
-Controllers × delays × seeds (× T2 delays back, jitters, losses, mass mismatches, scenarios) into ``sweep.csv``,
+Controllers × delays × seeds (× T2 delays back, jitters, losses, mass mismatches, operator's hands, scenarios)
+into ``sweep.csv``,
 ``summary.csv`` (95 % intervals over seeds), ``report.md`` and plots against delay.
 
     teleop sweep --delays 0.1 0.5 2 --controllers ismc pd wave tdpa --seeds 0:30 --out runs/sweep
@@ -8,9 +9,10 @@ Controllers × delays × seeds (× T2 delays back, jitters, losses, mass mismatc
 
 Every run is the in-process loop of :func:`shared.loop.build` on a scenario with only
 ``controller``, ``channel.delay`` (``T1``, and ``T2`` unless ``--delays-back`` gives
-``channel.delay_back``), ``channel.jitter``, ``channel.loss``, ``slave.mass_mismatch`` and ``seed``
-changed (an axis not given stays at the scenario's value). Each ``(scenario, controller, mass
-mismatch, seed)`` also runs at ``T = 0`` both ways without jitter or loss, the delay-free
+``channel.delay_back``), ``channel.jitter``, ``channel.loss``, ``slave.mass_mismatch``,
+``operator.hand.kind`` (``--hands none arm``: a force source, or the intended force through a human
+arm) and ``seed`` changed (an axis not given stays at the scenario's value). Each ``(scenario,
+controller, mass mismatch, hand, seed)`` also runs at ``T = 0`` both ways without jitter or loss, the delay-free
 reference its delayed runs are judged against (:func:`shared.analysis.metrics.reference_error`);
 every delay ``> 0`` runs with every ``T2``, jitter and loss. Metrics per run (``sweep.csv``, one row each,
 naming all its axes, with its ``status``: ``ok``, ``diverged`` or ``failed``): position RMSE/NRMSE
@@ -20,7 +22,7 @@ error, position drift, and the channel energy a passivity observer measures
 seed) the mean, standard deviation and 95 % Student-t interval of each metric over the stable
 seeds (:mod:`shared.analysis.seedstats`); ``report.md`` compares the controllers of each cell and
 says a difference only where their intervals separate. Each run also leaves
-``runs/<controller>_T<delay>[_B<delay back>][_J<jitter>][_L<loss>][_M<mismatch>]_seed<seed>/record.mcap`` (the
+``runs/<controller>_T<delay>[_B<delay back>][_J<jitter>][_L<loss>][_M<mismatch>][_Harm]_seed<seed>/record.mcap`` (the
 same record ``teleop experiment`` writes, :mod:`shared.record.experiment_record`, so ``teleop
 report`` judges it by the same code) and that run's ``metrics.json``: the worker returns their
 bytes and this process writes them, so workers need no shared filesystem. Plots
@@ -128,7 +130,10 @@ def run_case(scenario: Scenario, reference: dict[str, np.ndarray] | None = None)
 
 # Every axis of a study; a row names all of them. A cell is every axis but the seed.
 # delay_s is T1 (master -> slave), delay_back_s T2 (slave -> master: T1 unless --delays-back).
-AXES = ["scenario", "controller", "delay_s", "delay_back_s", "jitter_s", "loss", "mass_mismatch", "seed"]
+# hand is the operator's (operator.hand.kind: "none", a force source, or "arm").
+AXES = ["scenario", "controller", "delay_s", "delay_back_s", "jitter_s", "loss", "mass_mismatch", "hand", "seed"]
+#: The values of the hand axis (shared.scenario's operator.hand.kind).
+HANDS = ("none", "arm")
 CELL = [a for a in AXES if a != "seed"]
 METRICS = ["ref_nrmse", "ref_rmse", "ref_max_error", "tracking_nrmse", "tracking_nrmse_free", "tracking_rmse",
            "tracking_max_error", "force_rmse", "force_nrmse", "transparency_nrmse", "drift", "energy_final",
@@ -152,6 +157,7 @@ class Task:
     loss: float = 0.0
     mass_mismatch: float = 0.0
     delay_back: float | None = None  # T2 (slave -> master) when not ``delay``; ``delay`` is then T1
+    hand: str = "none"  # the operator's operator.hand.kind
 
     @property
     def back(self) -> float:
@@ -160,11 +166,13 @@ class Task:
 
     @property
     def name(self) -> str:
-        """The run's folder name under ``runs/`` (T2, jitter, loss and mass mismatch only where given / not 0)."""
+        """The run's folder name under ``runs/`` (T2, jitter, loss, mass mismatch and the arm only where
+        given / not 0 / not "none")."""
         back = "" if self.delay_back is None else f"_B{self.delay_back:g}"
         extra = "".join(f"_{tag}{v:g}" for tag, v in (("J", self.jitter), ("L", self.loss),
                                                        ("M", self.mass_mismatch)) if v)
-        return f"{self.controller}_T{self.delay:g}{back}{extra}_seed{self.seed}"
+        hand = "" if self.hand == "none" else f"_H{self.hand}"
+        return f"{self.controller}_T{self.delay:g}{back}{extra}{hand}_seed{self.seed}"
 
 
 def _scenario_of(task: Task) -> Scenario:
@@ -172,7 +180,7 @@ def _scenario_of(task: Task) -> Scenario:
     over: dict[str, object] = {"controller": task.controller, "channel.delay": task.delay, "seed": task.seed,
                                "channel.delay_forward": None, "channel.delay_back": task.delay_back,
                                "channel.jitter": task.jitter, "channel.loss": task.loss,
-                               "slave.mass_mismatch": task.mass_mismatch}
+                               "slave.mass_mismatch": task.mass_mismatch, "operator.hand.kind": task.hand}
     if task.duration is not None:
         over["duration"] = task.duration
     return load(task.scenario, over)
@@ -191,7 +199,8 @@ def _row(task: Task, res: Result) -> dict[str, object]:
 
 def _axes(task: Task) -> dict[str, object]:
     return {"scenario": task.scenario, "controller": task.controller, "delay_s": task.delay, "delay_back_s": task.back,
-            "jitter_s": task.jitter, "loss": task.loss, "mass_mismatch": task.mass_mismatch, "seed": task.seed}
+            "jitter_s": task.jitter, "loss": task.loss, "mass_mismatch": task.mass_mismatch, "hand": task.hand,
+            "seed": task.seed}
 
 
 def _failed_row(task: Task, attempts: int, reason: str) -> dict[str, object]:
@@ -256,10 +265,10 @@ class Grid:
 def make_grid(scenarios: Sequence[str], controllers: Sequence[str], delays: Sequence[float], seeds: Sequence[int],
               duration: float | None = None, jitters: Sequence[float] | None = None,
               losses: Sequence[float] | None = None, mass_mismatches: Sequence[float] | None = None,
-              delays_back: Sequence[float] | None = None) -> Grid:
+              delays_back: Sequence[float] | None = None, hands: Sequence[str] | None = None) -> Grid:
     """Every case of the axes given (``None``: that axis at the scenario's own value).
 
-    Each ``(scenario, controller, mass mismatch, seed)`` has one reference (``T = 0`` both ways, no
+    Each ``(scenario, controller, mass mismatch, hand, seed)`` has one reference (``T = 0`` both ways, no
     jitter, no loss); each delay ``> 0`` runs with every jitter and loss, and, with ``delays_back``,
     as ``T1`` with each of them as ``T2`` (else ``T2 = T1``).
 
@@ -279,13 +288,15 @@ def make_grid(scenarios: Sequence[str], controllers: Sequence[str], delays: Sequ
         js = once(float(v) for v in (jitters if jitters is not None else [sc.channel.jitter]))
         ls = once(float(v) for v in (losses if losses is not None else [sc.channel.loss]))
         ms = once(float(v) for v in (mass_mismatches if mass_mismatches is not None else [sc.slave.mass_mismatch]))
+        hs = once(hands if hands is not None else [sc.operator.hand.kind])
         for c in controllers:
             for mm in ms:
-                for s in seeds:
-                    ref = Task(name, c, 0.0, int(s), duration, 0.0, 0.0, mm)
-                    refs.append(ref)
-                    delayed[ref] = [replace(ref, delay=float(d), jitter=j, loss=lo, delay_back=b)
-                                    for d in delays if d > 0 for b in backs for j in js for lo in ls]
+                for h in hs:
+                    for s in seeds:
+                        ref = Task(name, c, 0.0, int(s), duration, 0.0, 0.0, mm, hand=h)
+                        refs.append(ref)
+                        delayed[ref] = [replace(ref, delay=float(d), jitter=j, loss=lo, delay_back=b)
+                                        for d in delays if d > 0 for b in backs for j in js for lo in ls]
     # Every value checked here, once per distinct case but the seed: a bad one fails before anything runs.
     for t in {replace(t, seed=0) for t in [*refs, *(d for v in delayed.values() for d in v)]}:
         _scenario_of(t)
@@ -381,14 +392,14 @@ def run_grid(scenario: str | Sequence[str], controllers: Sequence[str], delays: 
              record_dir: Path | None = None, *, scheduler: str | None = None,
              jitters: Sequence[float] | None = None, losses: Sequence[float] | None = None,
              mass_mismatches: Sequence[float] | None = None, delays_back: Sequence[float] | None = None,
-             timeout: float = CASE_TIMEOUT_S) -> list[dict[str, object]]:
+             hands: Sequence[str] | None = None, timeout: float = CASE_TIMEOUT_S) -> list[dict[str, object]]:
     """All rows of the grid (the ``T = 0`` reference runs included), sorted by every axis.
 
     ``jobs``: local worker processes (1: this process); ``scheduler``: a Dask scheduler's address,
     or ``"local"`` for a ``LocalCluster`` of ``jobs`` processes. See :func:`run_sweep`.
     """
     grid = make_grid([scenario] if isinstance(scenario, str) else scenario, controllers, delays, seeds,
-                     duration, jitters, losses, mass_mismatches, delays_back)
+                     duration, jitters, losses, mass_mismatches, delays_back, hands)
     backend = open_backend(jobs, scheduler, grid.size)
     try:
         return run_sweep(grid, backend, progress, record_dir, timeout).rows
@@ -492,17 +503,23 @@ def plot(rows: list[dict[str, object]], out: Path, marks: dict[str, float], titl
 
 def _lines(rows: list[dict[str, object]]) -> dict[tuple[str, str, str], list[dict[str, object]]]:
     """The rows of each line of a plot, by (legend label, controller, line style)."""
-    short = {"delay_back_s": "T2", "jitter_s": "jitter", "loss": "loss", "mass_mismatch": "mass mismatch"}
+    short = {"delay_back_s": "T2", "jitter_s": "jitter", "loss": "loss", "mass_mismatch": "mass mismatch",
+             "hand": "hand"}
     # T2 makes lines only when it is an axis of its own (it follows T1 otherwise).
     asymmetric = any(r.get("delay_back_s", r["delay_s"]) != r["delay_s"] for r in rows)
     varying = [a for a in short if len({r.get(a, 0.0) for r in rows}) > 1 and (a != "delay_back_s" or asymmetric)]
-    combos = sorted({tuple(float(r[a]) for a in varying) for r in rows})  # type: ignore[arg-type]
+
+    def value(r: dict[str, object], a: str) -> float | str:
+        return str(r[a]) if a == "hand" else float(r[a])  # type: ignore[arg-type]
+
+    combos = sorted({tuple(value(r, a) for a in varying) for r in rows})  # type: ignore[type-var]
     styles = ["-", "--", "-.", ":"]
     out: dict[tuple[str, str, str], list[dict[str, object]]] = {}
     for r in sorted(rows, key=lambda r: str(r["controller"])):
-        combo = tuple(float(r[a]) for a in varying)  # type: ignore[arg-type]
+        combo = tuple(value(r, a) for a in varying)
         c = str(r["controller"])
-        label = c + "".join(f", {short[a]} {v:g}" for a, v in zip(varying, combo, strict=True))
+        label = c + "".join(f", {short[a]} {v:g}" if isinstance(v, float) else f", {short[a]} {v}"
+                            for a, v in zip(varying, combo, strict=True))
         out.setdefault((label, c, styles[combos.index(combo) % len(styles)]), []).append(r)
     return out
 
@@ -595,8 +612,9 @@ def write_report(cells: list[dict[str, object]], path: Path) -> tuple[int, int]:
         axes = dict(zip([a for a in CELL if a != "controller"], key, strict=True))
         t = (f"T = {axes['delay_s']:g} s" if axes["delay_back_s"] == axes["delay_s"] else
              f"T1 = {axes['delay_s']:g} s, T2 = {axes['delay_back_s']:g} s")
+        hand = "" if axes["hand"] == "none" else f", hand {axes['hand']}"
         body += [f"## {axes['scenario']}: {t}, jitter {axes['jitter_s']:g} s, "
-                 f"loss {axes['loss']:g}, mass mismatch {axes['mass_mismatch']:g}", ""]
+                 f"loss {axes['loss']:g}, mass mismatch {axes['mass_mismatch']:g}{hand}", ""]
         for c in members:
             body.append(f"- {c['controller']}: {c['stable']} of {c['seeds']} seeds stable"
                         + (f", {c['failed']} failed" if c["failed"] else ""))
@@ -637,6 +655,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--mass-mismatches", nargs="+", metavar="M",
                     help="slave inertia mismatches (true = nominal x (1 + M), M > -1), each with every case "
                          "(default: the scenario's)")
+    ap.add_argument("--hands", nargs="+", metavar="HAND",
+                    help="the operator: 'none' (a force source) or 'arm' (the intended force through a human "
+                         "arm's impedance, operator.hand), each with every case (default: the scenario's)")
     ap.add_argument("--duration", type=float, help="simulated seconds per run (default: the scenario's)")
     ap.add_argument("--jobs", type=int,
                     help="local worker processes (default: the machine's cores; 1: this process, no deadline); "
@@ -662,6 +683,8 @@ def main(argv: list[str] | None = None) -> int:
         masses = _floats("--mass-mismatches", args.mass_mismatches, -1.0)
         if masses is not None and min(masses) <= -1.0:
             raise ValueError(f"--mass-mismatches {min(masses):g}: must exceed -1 (the true inertia must be > 0)")
+        if args.hands is not None and (bad := [h for h in args.hands if h not in HANDS]):
+            raise ValueError(f"--hands {bad[0]}: must be one of {', '.join(map(repr, HANDS))}")
         if any(d < 0 or not math.isfinite(d) for d in args.delays):
             raise ValueError(f"--delays {' '.join(f'{d:g}' for d in args.delays)}: must be finite and >= 0")
         if not (args.case_timeout > 0 and math.isfinite(args.case_timeout)):
@@ -671,7 +694,7 @@ def main(argv: list[str] | None = None) -> int:
         if why := out_dir_problem(args.out):
             raise ValueError(f"--out {args.out}: {why}")
         grid = make_grid(args.scenarios, args.controllers, args.delays, seeds, args.duration, jitters, losses, masses,
-                         backs)
+                         backs, args.hands)
         marks = {name: limits(name) for name in args.scenarios}
     except (ValueError, ScenarioError) as exc:  # ScenarioError is a ValueError; named for the reader
         print(f"error: {exc}", file=sys.stderr)
@@ -704,16 +727,19 @@ def main(argv: list[str] | None = None) -> int:
         where.mkdir(exist_ok=True)
         figures[name] = plot([r for r in rows if r["scenario"] == name], where, marks[name], Path(name).stem)
     largest = max(args.delays)
-    # The ranking of one cell per controller: the first scenario at the smallest jitter, loss and mismatch.
+    # The ranking of one cell per controller: the first scenario at the smallest jitter, loss and
+    # mismatch, the force source where it ran.
     at = [r for r in rows if r["scenario"] == args.scenarios[0] and r["delay_s"] == largest]
     if at:
         low = {a: min(float(r[a]) for r in at) for a in ("jitter_s", "loss", "mass_mismatch")}  # type: ignore[arg-type]
         at = [r for r in at if all(r[a] == v for a, v in low.items())]
+        hands_run = {str(r["hand"]) for r in at}
+        at = [r for r in at if r["hand"] == ("none" if "none" in hands_run else min(hands_run))]
     order = ranking(at, largest)
     one = len(args.scenarios) == 1
     summary = {"scenarios": args.scenarios, "marks": marks[args.scenarios[0]] if one else marks,
                "figures": figures[args.scenarios[0]] if one else figures,
-               "records": None if args.no_records else ("runs/<controller>_T<delay>[_B..][_J..][_L..][_M..]_seed"
+               "records": None if args.no_records else ("runs/<controller>_T<delay>[_B..][_J..][_L..][_M..][_Harm]_seed"
                                                         "<seed>/record.mcap"),
                "cases": len(rows), "failed": res.failed, "retried": res.retried,
                "report": {"comparisons": made, "resolved": resolved},

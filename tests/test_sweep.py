@@ -7,6 +7,7 @@ Every cluster here is a real ``LocalCluster`` of real worker processes on 127.0.
 
 from __future__ import annotations
 
+import csv
 import math
 import os
 import signal
@@ -58,12 +59,13 @@ def test_this_process_and_a_local_cluster_give_byte_identical_csvs(tmp_path: Pat
     # 2 laws x 2 seeds: 4 references, and 4 x 2 jitters delayed runs; every row names every axis.
     assert len(here) == 12 and all(r["status"] == "ok" for r in here)
     header = a[0].decode().splitlines()[0].split(",")
-    assert header == sweep.COLUMNS and header[:8] == sweep.AXES
+    assert header == sweep.COLUMNS and header[:9] == sweep.AXES
     assert {(r["delay_s"], r["jitter_s"]) for r in here} == {(0.0, 0.0), (0.2, 0.0), (0.2, 0.02)}
     assert all(r["delay_back_s"] == r["delay_s"] for r in here)  # no --delays-back: T2 = T1
+    assert all(r["hand"] == "none" for r in here)  # no --hands: the scenario's force source
     # summary.csv: one row per cell (every axis but the seed), over the 2 seeds.
     summary = a[1].decode().splitlines()
-    assert len(summary) == 1 + 6 and all(line.split(",")[7:9] == ["2", "2"] for line in summary[1:])
+    assert len(summary) == 1 + 6 and all(line.split(",")[8:10] == ["2", "2"] for line in summary[1:])
 
 
 def test_delays_back_is_the_papers_t2_of_each_delayed_run() -> None:
@@ -81,6 +83,31 @@ def test_delays_back_is_the_papers_t2_of_each_delayed_run() -> None:
     for key in ("tracking_nrmse", "tracking_nrmse_free", "tracking_max_error", "max_torque_slave"):
         assert asym[key] == m[key] or (math.isnan(asym[key]) and math.isnan(m[key])), key  # type: ignore[arg-type]
     assert asym["tracking_nrmse"] != rows[2]["tracking_nrmse"]  # T2 changed the run
+
+
+def test_hands_runs_each_case_with_the_force_source_and_with_the_arm(tmp_path: Path) -> None:
+    """``--hands none arm``: every case, its T = 0 reference included, once per hand; an arm row is
+    ``teleop experiment`` with ``operator.hand.kind = "arm"`` (the same metrics, exactly), and the arm
+    changed the run; its record is under ``_Harm``."""
+    from teleop_lab.shared.experiment import run as run_experiment
+    from teleop_lab.shared.scenario import load
+
+    out = tmp_path / "sw"
+    assert sweep.main(["--controllers", "ismc", "--delays", "0.2", "--duration", "2", "--jobs", "1",
+                       "--no-progress", "--hands", "none", "arm", "--out", str(out)]) == 0
+    with (out / "sweep.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    assert [(r["delay_s"], r["hand"]) for r in rows] == [("0", "arm"), ("0", "none"), ("0.2", "arm"),
+                                                         ("0.2", "none")]
+    assert (out / "runs" / "ismc_T0.2_Harm_seed0" / "record.mcap").is_file()
+    assert (out / "runs" / "ismc_T0.2_seed0" / "record.mcap").is_file()
+    assert "## paper-1dof: T = 0.2 s, jitter 0 s, loss 0, mass mismatch 0, hand arm" in (out / "report.md").read_text()
+    m = run_experiment(scenario=load("paper-1dof", {"duration": 2.0, "seed": 0, "channel.delay": 0.2,
+                                                    "operator.hand.kind": "arm"})).metrics
+    arm, source = rows[2], rows[3]
+    for key in ("tracking_nrmse", "tracking_max_error", "max_torque_slave"):
+        assert math.isfinite(m[key]) and float(arm[key]) == pytest.approx(m[key], rel=1e-8), key
+    assert arm["tracking_max_error"] != source["tracking_max_error"]
 
 
 def test_a_killed_worker_loses_no_case_and_a_raising_case_is_a_failed_row(tmp_path: Path, cluster: Any) -> None:
@@ -195,6 +222,7 @@ def _free_port() -> int:
     (["--jitters", "-0.1"], "--jitters -0.1: must be between 0 and inf"),
     (["--mass-mismatches", "-1"], "--mass-mismatches -1: must exceed -1"),
     (["--delays-back", "-0.1"], "--delays-back -0.1: must be between 0 and inf"),
+    (["--hands", "none", "glove"], "--hands glove: must be one of 'none', 'arm'"),
     (["--case-timeout", "0"], "--case-timeout 0: must be > 0 s"),
     (["--scheduler", "tcp://127.0.0.1:{port}"], "--scheduler tcp://127.0.0.1:{port}: no Dask scheduler answered"),
     (["--scheduler", "http://127.0.0.1:{port}"], "--scheduler http://127.0.0.1:{port}: not a scheduler address"),
