@@ -66,7 +66,8 @@ def add_override_flags(ap: argparse.ArgumentParser, *, scenario_required: bool =
                         help="a built-in name or a TOML file (default: %(default)s)")
     ap.add_argument("--delay", type=float, help="one-way delay T in seconds (both directions)")
     ap.add_argument("--duration", type=float, help="simulated seconds")
-    ap.add_argument("--seed", type=int, help="seed of sensors, channel and random signals")
+    ap.add_argument("--seed", type=int, help="seed of the sensors' noise and the channel's jitter and loss "
+                                                   "(the operator's random force has its own: operator.seed)")
     # Checked with the scenario (not by argparse's choices), so that a wrong name is reported with
     # every other mistake of the scenario at once.
     ap.add_argument("--controller", metavar="LAW",

@@ -28,7 +28,8 @@ report`` judges it by the same code) and that run's ``metrics.json``: the worker
 bytes and this process writes them, so workers need no shared filesystem. Plots
 (``tracking.png``, ``force.png``, ``energy.png``): the seed mean per controller against delay with
 its interval as a band, the Llewellyn ``T_max`` of the ismc gains (eq. 39) marked when an ismc law
-ran and the P+d condition's ``T̄`` when pd did.
+ran and the P+d condition's ``T̄`` when pd did; ``energy_time.png``: the channel energy over time
+of each controller at the largest delay (the ranking's cell), the seed mean and its interval.
 
 Where the cases run (:mod:`shared.dispatch`): a spawn-safe :mod:`multiprocessing` pool (``--jobs``,
 default: the machine's cores; 1: this process), or a Dask cluster (``--scheduler``). A case that
@@ -142,6 +143,7 @@ METRICS = ["ref_nrmse", "ref_rmse", "ref_max_error", "tracking_nrmse", "tracking
 # case raised, lost its worker or passed its deadline, twice: error says why).
 COLUMNS = [*AXES, "status", "stable", *METRICS, "error"]
 CASE_TIMEOUT_S = 600.0  # a case's deadline from its submission (--case-timeout)
+ENERGY_EVERY_S = 0.01  # the channel energy over time is kept at this interval (energy_time.png)
 
 
 @dataclass(frozen=True)
@@ -237,9 +239,14 @@ def work(job: Job) -> dict[str, object]:
     """Run one case on a worker: its row, the series a delayed case needs (a reference's), and
     its ``record.mcap`` bytes and ``metrics.json`` text (``None`` without ``job.record``)."""
     res = run_case(job.scenario, job.reference)
-    out: dict[str, object] = {"row": _row(job.task, res), "series": None, "record": None, "metrics": None}
+    out: dict[str, object] = {"row": _row(job.task, res), "series": None, "record": None, "metrics": None,
+                              "energy": None}
     if job.task.delay == 0.0 and not res.error:
         out["series"] = {"q_s": res.series["q_s"], "t": res.series["t"]}
+    if not res.error:
+        k = max(1, int(round(ENERGY_EVERY_S / job.scenario.dt)))
+        E = M.channel_energy(res.series, job.scenario.dt)
+        out["energy"] = (res.series["t"][::k].copy(), E[::k].copy())
     if job.record:
         # Through a private folder of the worker's: the client writes the run's files, not the worker.
         with tempfile.TemporaryDirectory(prefix="teleop-sweep-") as tmp:
@@ -309,6 +316,8 @@ class SweepResult:
 
     rows: list[dict[str, object]]
     retried: dict[str, list[str]] = field(default_factory=dict)  # case -> the reason of each failed attempt
+    #: Each run's channel energy over time, ``(t, E)`` every ENERGY_EVERY_S (runs that finished).
+    energy: dict[Task, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     failed: list[str] = field(default_factory=list)
     dashboard: str = ""
     # case -> (seconds it ran on its worker, seconds from its submission to its row here): see dispatch.Outcome.
@@ -349,6 +358,8 @@ def run_sweep(grid: Grid, backend: dispatch.Backend, progress: bool = True, reco
             result.timing[_where(grid, task)] = (out.run_s, out.turnaround_s)
             result.rows.append(v["row"])
             series = v["series"]
+            if v.get("energy") is not None:
+                result.energy[task] = v["energy"]
             if record_dir is not None:
                 _save(record_dir / _where(grid, task), v["record"], v["metrics"])
         bar.update()
@@ -501,6 +512,53 @@ def plot(rows: list[dict[str, object]], out: Path, marks: dict[str, float], titl
     return drawn
 
 
+def plot_energy_over_time(energy: dict[Task, tuple[np.ndarray, np.ndarray]], cells: list[dict[str, object]],
+                          out: Path, title: str) -> dict[str, object]:
+    """``energy_time.png``: the channel energy ``E(t)`` (:func:`shared.analysis.metrics.channel_energy`)
+    of the runs of ``cells`` (rows: each one's axes but the seed pick its runs), one line per cell,
+    the mean over its seeds with the 95 % interval as a band (:func:`shared.analysis.seedstats.band`);
+    a line below 0 is energy the channel made. Returns what it drew: per line, its seeds and the
+    lowest mean."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from teleop_lab.shared.analysis.figures import legend_outside, save
+
+    wanted = {tuple(c[a] for a in CELL): c for c in cells}
+    runs: dict[tuple, list[tuple[np.ndarray, np.ndarray]]] = {}
+    for task, tE in sorted(energy.items(), key=lambda kv: kv[0].seed):
+        key = tuple(_axes(task)[a] for a in CELL)
+        if key in wanted:
+            runs.setdefault(key, []).append(tE)
+    fig, ax = plt.subplots(figsize=(8.0, 3.6))
+    drawn: dict[str, object] = {}
+    for key in sorted(runs, key=lambda k: str(wanted[k]["controller"])):
+        n = min(len(t) for t, _ in runs[key])
+        t = runs[key][0][0][:n]
+        mean, lo, hi = seedstats.band(np.stack([E[:n] for _, E in runs[key]]))
+        c = wanted[key]
+        label = str(c["controller"]) + (f", hand {c['hand']}" if c.get("hand", "none") != "none" else "")
+        (line,) = ax.plot(t, mean, lw=1.2, label=label)
+        if np.isfinite(lo).any():
+            ax.fill_between(t, lo, hi, color=line.get_color(), alpha=0.2, lw=0)
+        drawn[label] = {"seeds": len(runs[key]), "min_mean_J": float(np.min(mean))}
+    ax.axhline(0.0, color="0.4", lw=0.8)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("channel energy E(t) (J)")
+    axes = next(iter(wanted.values()), {})
+    delay = (f"T = {axes['delay_s']:g} s" if axes and axes["delay_back_s"] == axes["delay_s"] else
+             f"T1 = {axes.get('delay_s', 0):g} s, T2 = {axes.get('delay_back_s', 0):g} s")
+    k = max((v["seeds"] for v in drawn.values()), default=0)  # type: ignore[index]
+    ax.set_title(f"{title}: channel energy over time at {delay}\n"
+                 f"{'one seed' if k == 1 else f'mean of {k} seeds, band: its 95 % interval'}; below 0: "
+                 "energy the channel made", fontsize=9)
+    legend_outside(ax)
+    save(fig, out / "energy_time.png")
+    return drawn
+
+
 def _lines(rows: list[dict[str, object]]) -> dict[tuple[str, str, str], list[dict[str, object]]]:
     """The rows of each line of a plot, by (legend label, controller, line style)."""
     short = {"delay_back_s": "T2", "jitter_s": "jitter", "loss": "loss", "mass_mismatch": "mass mismatch",
@@ -644,8 +702,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--controllers", nargs="+", default=list(CONTROLLERS), choices=CONTROLLERS, metavar="LAW",
                     help=f"control laws to compare: {', '.join(CONTROLLERS)} (default: all)")
     ap.add_argument("--seeds", nargs="+", default=["0"], metavar="SEED",
-                    help="seeds of sensors, channel and random signals, each N or a range A:B (A to B - 1, "
-                         "e.g. 0:30); each runs every case (default: 0)")
+                    help="seeds of the sensors' noise and the channel's jitter and loss, each N or a range A:B "
+                         "(A to B - 1, e.g. 0:30); each runs every case; the operator's random force keeps "
+                         "the scenario's operator.seed (default: 0)")
     ap.add_argument("--delays-back", nargs="+", metavar="T2",
                     help="slave -> master delays T2 in s, each with every delay > 0 as T1 (default: T2 = T1)")
     ap.add_argument("--jitters", nargs="+", metavar="S",
@@ -736,6 +795,7 @@ def main(argv: list[str] | None = None) -> int:
         hands_run = {str(r["hand"]) for r in at}
         at = [r for r in at if r["hand"] == ("none" if "none" in hands_run else min(hands_run))]
     order = ranking(at, largest)
+    energy_time = plot_energy_over_time(res.energy, at, args.out, Path(args.scenarios[0]).stem) if at else {}
     one = len(args.scenarios) == 1
     summary = {"scenarios": args.scenarios, "marks": marks[args.scenarios[0]] if one else marks,
                "figures": figures[args.scenarios[0]] if one else figures,
@@ -743,10 +803,13 @@ def main(argv: list[str] | None = None) -> int:
                                                         "<seed>/record.mcap"),
                "cases": len(rows), "failed": res.failed, "retried": res.retried,
                "report": {"comparisons": made, "resolved": resolved},
-               "ranking_at_largest_delay": {"delay_s": largest, "by": "ref_nrmse", "order": order}}
+               "ranking_at_largest_delay": {"delay_s": largest, "by": "ref_nrmse", "order": order},
+               "energy_over_time": {"figure": "energy_time.png" if energy_time else None,
+                                    "scenario": args.scenarios[0], "delay_s": largest, "lines": energy_time}}
     (args.out / "sweep.json").write_text(json.dumps(summary, indent=2, default=str) + "\n")
     print(f"wrote {args.out}/sweep.csv ({len(rows)} runs, {len(res.failed)} failed, {len(res.retried)} retried), "
           f"summary.csv, report.md ({resolved} of {made} comparisons resolved), tracking.png, force.png, energy.png"
+          + (", energy_time.png" if energy_time else "")
           + ("" if args.no_records else ", and runs/*/record.mcap + metrics.json per run"))
     print("at T = {:g} s, by position NRMSE vs the delay-free run: {}".format(
         largest, ", ".join(f"{c} {v:.3f}" for c, v in order)))

@@ -131,6 +131,11 @@ def test_sweep_cli_writes_csv_and_plots(tmp_path: Path) -> None:
     summary = json.loads((out / "sweep.json").read_text())
     assert math.isclose(summary["marks"]["llewellyn_t_max_s"], 0.365, abs_tol=0.01)
     assert summary["figures"]["energy.png"] == ["energy_min", "energy_final"]
+    # The channel energy over time at the largest delay: one line per controller, from its runs.
+    assert (out / "energy_time.png").stat().st_size > 10_000
+    over_time = summary["energy_over_time"]
+    assert over_time["figure"] == "energy_time.png" and over_time["delay_s"] == 0.1
+    assert over_time["lines"]["tdpa"]["seeds"] == 1 and over_time["lines"]["tdpa"]["min_mean_J"] > -1e-5
 
 
 # --- reproduce ----------------------------------------------------------------------------------

@@ -1,8 +1,10 @@
 """Statistics of a sweep over seeds: per cell the mean, standard deviation and 95 % interval.
 
 A *cell* is one combination of every axis of a sweep but the seed (scenario, controller, delay,
-jitter, loss, mass mismatch); its seeds are independent draws of the sensors, the channel and the
-random signals, so the spread over them is what one more seed would vary by. Per cell and metric
+jitter, loss, mass mismatch, hand); its seeds are independent draws of what the seed draws (in
+``teleop sweep`` the sensors' noise and the channel's jitter and loss; ``teleop reproduce`` also
+sets the operator's random force from it), so the spread over them is what one more seed would
+vary by. Per cell and metric
 (:func:`summarize`): ``n`` (the stable runs of the cell whose value is finite; an unstable or
 failed run has no value that a mean could use), the mean, the sample standard deviation
 (``ddof = 1``) and the 95 % confidence interval of the mean by Student's t,
@@ -42,6 +44,21 @@ class Interval:
     def resolved(self) -> bool:
         """Whether there is an interval at all (two values or more)."""
         return self.n >= 2 and math.isfinite(self.lo) and math.isfinite(self.hi)
+
+
+def band(samples: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per column of ``samples`` (one row per seed): the mean and the bounds of its 95 % Student-t
+    interval, as :func:`interval` gives them for one value (NaN bounds with one row)."""
+    from scipy.stats import t as student_t
+
+    x = np.asarray(samples, float)
+    n = x.shape[0]
+    mean = x.mean(axis=0)
+    if n < 2:
+        nan = np.full_like(mean, math.nan)
+        return mean, nan, nan.copy()
+    half = float(student_t.ppf(0.5 + LEVEL / 2, n - 1)) * x.std(axis=0, ddof=1) / math.sqrt(n)
+    return mean, mean - half, mean + half
 
 
 def interval(values: Sequence[float]) -> Interval:
