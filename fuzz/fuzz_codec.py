@@ -29,9 +29,9 @@ def check(dec: MessageDecoder, msg: object) -> None:
     assert msg.version == SCHEMA_VERSION
     for name in dec._floats:
         assert math.isfinite(getattr(msg, name)), name
-    for name, may_be_empty in dec._vectors:
+    for name, _, may_be_empty in dec._vectors:
         v = getattr(msg, name)
-        n = dec.m if name in TASK_FIELDS else dec.n
+        n = dec.m if name in TASK_FIELDS else dec.n  # its own reading of the lengths, not the decoder's
         assert n is None or len(v) == n or (may_be_empty and not v), name
         assert all(math.isfinite(x) for x in v), name
 

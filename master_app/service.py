@@ -45,6 +45,9 @@ class MasterAdapter:
     def evaluation(self) -> None:
         return None
 
+    def sync_counters(self) -> None:
+        """Nothing to copy: the master's counts are kept in ``ctx.counters`` as they happen."""
+
     def step(self, t: float, inputs: list[tuple[float, bytes]], seq: int | None) -> MasterState:
         ctx, counters = self.ctx, self.ctx.counters
         applied = counters["configs"]

@@ -12,20 +12,22 @@ empty, like ``OperatorCommand.target``).
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
+import operator
 import threading
 import time
 from collections.abc import Callable
 from typing import Any, Generic, TypeVar
 
 import msgspec
-import numpy as np
 
 from teleop_lab.shared.messages import SCHEMA_VERSION, MasterState, OperatorCommand, SlaveState, SlaveTruth
 
 M = TypeVar("M", bound=msgspec.Struct)
 _isfinite = math.isfinite
+_chain = itertools.chain.from_iterable
 
 
 class DecodeError(ValueError):
@@ -42,12 +44,12 @@ class DecodeError(ValueError):
 
 
 def _enc_hook(obj: Any) -> Any:
-    # numpy arrays and scalars are what the control core produces; msgspec knows neither.
-    if isinstance(obj, np.ndarray):
+    # numpy arrays and scalars are what the control core produces; msgspec knows neither. Both have
+    # tolist (a scalar's gives its Python value); asking first costs a 1 kHz site a test per field.
+    try:
         return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    raise NotImplementedError(f"cannot encode {type(obj).__name__}")
+    except AttributeError:
+        raise NotImplementedError(f"cannot encode {type(obj).__name__}") from None
 
 
 _ENCODER = msgspec.msgpack.Encoder(enc_hook=_enc_hook)  # one encoder: no per-message setup
@@ -95,13 +97,18 @@ class MessageDecoder(Generic[M]):
         self.n = n
         self.m = n if m is None else m
         self._decoder = msgspec.msgpack.Decoder(cls)
-        self._vectors: list[tuple[str, bool]] = []  # (name, may be empty)
+        self._vectors: list[tuple[str, int | None, bool]] = []  # (name, required length, may be empty)
         self._floats: list[str] = []
         for f in msgspec.structs.fields(cls):
             if f.type is float and not (isinstance(f.default, float) and math.isnan(f.default)):
                 self._floats.append(f.name)
             elif getattr(f.type, "__args__", None) == (float,):
-                self._vectors.append((f.name, f.default == ()))
+                self._vectors.append((f.name, self.m if f.name in TASK_FIELDS else self.n, f.default == ()))
+        self._valid_lengths: tuple[int, ...] | None = None  # the vector lengths last found valid
+        # Every checked field in one C call per message (a 1 kHz site decodes one message a tick).
+        self._get_floats = operator.attrgetter(*self._floats) if len(self._floats) > 1 else None
+        self._get_vectors = operator.attrgetter(*(name for name, _, _ in self._vectors)) if len(self._vectors) > 1 \
+            else None
 
     def decode(self, payload: bytes) -> M:
         """Decode and validate ``payload``.
@@ -123,16 +130,26 @@ class MessageDecoder(Generic[M]):
             raise DecodeError(kind, f"{self.cls.__name__}: {e}") from None
         if msg.version != SCHEMA_VERSION:
             raise DecodeError("version", f"version {msg.version} != {SCHEMA_VERSION}")
-        for name in self._floats:
-            if not _isfinite(getattr(msg, name)):
-                raise DecodeError("nonfinite", f"{self.cls.__name__}.{name} is not finite")
-        for name, may_be_empty in self._vectors:
-            v = getattr(msg, name)
-            n = self.m if name in TASK_FIELDS else self.n
-            if n is not None and len(v) != n and not (may_be_empty and not v):
-                raise DecodeError("length", f"{self.cls.__name__}.{name} has {len(v)} elements, not {n}")
-            if not all(map(_isfinite, v)):
-                raise DecodeError("nonfinite", f"{self.cls.__name__}.{name} holds a non-finite value")
+        floats = (self._get_floats(msg) if self._get_floats is not None
+                  else tuple(getattr(msg, name) for name in self._floats))
+        # A sum is finite when every term is: one C call for the usual case; only a sum that is not
+        # (a non-finite term, or finite terms that overflowed) is looked at term by term.
+        if not _isfinite(sum(floats)):
+            for name, x in zip(self._floats, floats, strict=True):
+                if not _isfinite(x):
+                    raise DecodeError("nonfinite", f"{self.cls.__name__}.{name} is not finite")
+        vectors = (self._get_vectors(msg) if self._get_vectors is not None
+                   else tuple(getattr(msg, name) for name, _, _ in self._vectors))
+        lengths = tuple(map(len, vectors))
+        if lengths != self._valid_lengths:  # a sender's messages all have the same lengths
+            for (name, n, may_be_empty), v in zip(self._vectors, vectors, strict=True):
+                if n is not None and len(v) != n and not (may_be_empty and not v):
+                    raise DecodeError("length", f"{self.cls.__name__}.{name} has {len(v)} elements, not {n}")
+            self._valid_lengths = lengths
+        if not _isfinite(sum(_chain(vectors))):
+            for (name, _, _), v in zip(self._vectors, vectors, strict=True):
+                if not all(map(_isfinite, v)):
+                    raise DecodeError("nonfinite", f"{self.cls.__name__}.{name} holds a non-finite value")
         return msg
 
 

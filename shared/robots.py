@@ -54,6 +54,14 @@ class Robot:
     def task_dim(self) -> int:
         return {"joint": self.model.nv, "planar": 2, "cartesian": 3}[self.task]
 
+    @functools.cached_property
+    def pass_views(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``M`` (row-major), ``nle`` and ``g`` as views of :attr:`data`: what a pass writes, read
+        without a copy or a Python wrapper per tick (Pinocchio's arrays are views that follow the data)."""
+        # Pinocchio's M is column-major; M is symmetric, so its transpose is the same matrix in row-major
+        # order: every robot then hands the compiled steps arrays of one layout (one compilation).
+        return self.data.M.T, self.data.nle, self.data.g
+
     @property
     def q0(self) -> np.ndarray:
         return pin.neutral(self.model)
@@ -247,15 +255,13 @@ def dynamics(robot: Robot, q: np.ndarray, dq: np.ndarray) -> Dynamics:
     """
     model, data = robot.model, robot.data
     pin.computeAllTerms(model, data, q, dq)
+    M, nle, g = robot.pass_views
     if robot.task == "joint":
-        x, Jq = q, _task_eye(robot.n)
-    else:
-        m = robot.task_dim
-        Jq = pin.getFrameJacobian(model, data, robot.ee_frame, pin.LOCAL_WORLD_ALIGNED)[:m]
-        x = pin.updateFramePlacement(model, data, robot.ee_frame).translation[:m]
-    # Pinocchio's M is column-major; M is symmetric, so its transpose is the same matrix in row-major
-    # order: every robot then hands the compiled steps arrays of one layout (one compilation).
-    return Dynamics(data.M.T, data.nle, data.g, x, Jq)
+        return Dynamics(M, nle, g, q, _task_eye(robot.n))
+    m = robot.task_dim
+    Jq = pin.getFrameJacobian(model, data, robot.ee_frame, pin.LOCAL_WORLD_ALIGNED)[:m]
+    x = pin.updateFramePlacement(model, data, robot.ee_frame).translation[:m]
+    return Dynamics(M, nle, g, x, Jq)
 
 
 def with_own_data(robot: Robot) -> Robot:

@@ -52,6 +52,7 @@ from teleop_lab.shared.site_step import (
 
 # An empty vector the compiled steps may take (writable: numba compiles read-only arrays apart).
 _NONE = np.zeros(0)
+_asarray = np.asarray
 
 # --- the master site -----------------------------------------------------------------------------
 
@@ -84,9 +85,9 @@ class MasterSite:
         """Take a slave message (the newest wins; older or repeated ones are ignored)."""
         if msg.seq <= self._echo[0]:
             return False
-        self._f_e_d = np.asarray(msg.f_e, float)
-        self._remote = (np.asarray(msg.q, float), np.asarray(msg.dq_hat, float), self._f_e_d,
-                        np.asarray(msg.w, float), np.asarray(msg.e_in, float))
+        self._f_e_d = _asarray(msg.f_e, float)
+        self._remote = (_asarray(msg.q, float), _asarray(msg.dq_hat, float), self._f_e_d,
+                        _asarray(msg.w, float), _asarray(msg.e_in, float))
         self._has_remote = True
         self._echo = (msg.seq, msg.t_send)
         return True
@@ -264,12 +265,13 @@ class SlaveSite:
             if elapsed > (t - self._last_rx) + self.AHEAD_SLACK_S:
                 self.counters.ahead += 1
                 return False
-            if jumped(np.asarray(msg.q, float), self._r[0], self.v_max, elapsed + wd):
+            if jumped(_asarray(msg.q, float), self._r[0], self.v_max, elapsed + wd):
                 self.counters.jumps += 1
                 return False
         self._ref, self._last_rx, self._resync = msg, t, None
-        self._r = tuple(np.asarray(v, float) for v in (msg.q, msg.dq, msg.ddq, msg.f_e_echo, msg.w, msg.e_in,
-                                                      msg.tau_h, msg.tau_f))
+        self._r = (_asarray(msg.q, float), _asarray(msg.dq, float), _asarray(msg.ddq, float),
+                   _asarray(msg.f_e_echo, float), _asarray(msg.w, float), _asarray(msg.e_in, float),
+                   _asarray(msg.tau_h, float), _asarray(msg.tau_f, float))
         self.counters.accepted += 1
         return True
 

@@ -50,11 +50,13 @@ class SlaveAdapter:
         feed(ctx, inputs, self.decode_master, site.receive, "master")
         if seq is not None:
             site.seq = seq
-        out = site.step(t)
         counters["published"] += 1
-        c = site.counters
-        counters.update(holds=c.holds, jumps=c.jumps, ahead=c.ahead, resyncs=c.resyncs)
-        return out
+        return site.step(t)
+
+    def sync_counters(self) -> None:
+        """Copy the site's own counts into the stats' counters (once a stats window, not per tick)."""
+        c = self.site.counters
+        self.ctx.counters.update(holds=c.holds, jumps=c.jumps, ahead=c.ahead, resyncs=c.resyncs)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -108,6 +108,8 @@ class SimClock:
 
 def drain(ctx: ServiceContext, queue: PayloadQueue, what: str) -> list[tuple[float, bytes]]:
     """``queue.drain()``, counting as drops what its backlog bound threw away before this tick."""
+    if not queue.overflow and not len(queue):
+        return []  # the tick's usual case: no lock taken, no list built
     for _ in range(queue.take_overflow()):
         ctx.drops.drop("overflow", f"{what}: backlog full")
     return queue.drain()
@@ -121,8 +123,11 @@ def feed(ctx: ServiceContext, inputs: list[tuple[float, bytes]], decode: Callabl
     repeated) is counted as ``<what>_stale``; the rest as ``<what>_accepted``. Every decoded seq goes
     to ``ctx.gaps[what]``, which logs the ones that never came.
     """
+    if not inputs:
+        return
     counters = ctx.counters
     gaps = ctx.gaps.get(what) or ctx.gaps.setdefault(what, SeqGaps())
+    accepted = stale = 0
     for arrived, payload in inputs:
         try:
             msg = decode(payload)
@@ -130,8 +135,13 @@ def feed(ctx: ServiceContext, inputs: list[tuple[float, bytes]], decode: Callabl
             ctx.drops.drop(exc.kind, f"{what}: {exc}")
             continue
         gaps.see(msg.seq)
-        key = f"{what}_accepted" if accept(arrived, msg) else f"{what}_stale"
-        counters[key] = counters.get(key, 0) + 1
+        if accept(arrived, msg):
+            accepted += 1
+        else:
+            stale += 1
+    for key, count in ((f"{what}_accepted", accepted), (f"{what}_stale", stale)):
+        if count:
+            counters[key] = counters.get(key, 0) + count
 
 
 S = TypeVar("S")
@@ -208,7 +218,8 @@ class SiteAdapter(Protocol):
 
     ``evaluation_key`` (or None) names a stream of the simulator's ground truth, kept off the
     site's own messages; ``evaluation()`` returns the message of the step just taken, published
-    there after the site's (with the same ``t_send``).
+    there after the site's (with the same ``t_send``). ``sync_counters()`` brings ``ctx.counters``
+    up to date with the site's own counts once per stats message, not once per tick.
     """
 
     input_key: str
@@ -216,6 +227,9 @@ class SiteAdapter(Protocol):
     evaluation_key: str | None
 
     def evaluation(self) -> msgspec.Struct | None: ...
+
+    def sync_counters(self) -> None:
+        """Copy the site's own counts into ``ctx.counters``: called before each stats message."""
 
     def step(self, t: float, inputs: list[tuple[float, bytes]], seq: int | None) -> msgspec.Struct: ...
 
@@ -271,6 +285,7 @@ def run_service(name: str, args: argparse.Namespace, setup: Callable[[ServiceCon
         window = StatsWindow(scenario.dt, name)
 
         def publish_stats(stats: LoopStats) -> None:
+            adapter.sync_counters()
             ctx.drops.flush()
             ctx.applied.flush()
             stats_pub.put(encode_json({"loop": stats, "drops": ctx.drops.totals, "counters": ctx.counters,
