@@ -12,6 +12,7 @@ import math
 import os
 import signal
 import socket
+import statistics
 import threading
 import time
 from collections.abc import Iterator
@@ -228,6 +229,25 @@ def test_student_t_interval_and_the_sentences_it_allows() -> None:
     assert not diff and "not resolved, the intervals overlap" in text
     text, diff = seedstats.compare_sentence("drift", "ismc", iv, "pd", one)
     assert not diff and "not resolved (an interval needs 2 stable seeds or more)" in text
+
+
+def test_student_t_quantile_meets_its_closed_forms_and_the_normal_limit() -> None:
+    q, F = seedstats.student_t_quantile, seedstats.student_t_cdf
+    for p in (0.6, 0.9, 0.975, 0.995, 0.9999):
+        # 1 degree of freedom (Cauchy): tan(pi (p - 1/2)); 2: (2p - 1) sqrt(2 / (1 - (2p - 1)^2)).
+        assert math.isclose(q(p, 1), math.tan(math.pi * (p - 0.5)), rel_tol=1e-12), p
+        a = 2 * p - 1
+        assert math.isclose(q(p, 2), a * math.sqrt(2 / (1 - a * a)), rel_tol=1e-12), p
+        assert math.isclose(q(1 - p, 7), -q(p, 7), rel_tol=1e-15)  # symmetric about 0
+        for df in (1, 3, 19, 200):
+            assert abs(F(q(p, df), df) - p) < 1e-14, (p, df)  # the inverse of its distribution function
+    # Many degrees of freedom: the normal quantile (stdlib's), t = z + (z^3 + z) / (4 df) + O(df^-2).
+    z = statistics.NormalDist().inv_cdf(0.975)
+    assert abs(q(0.975, 1e4) - (z + (z**3 + z) / 4e4)) < 1e-7
+    assert q(0.975, 19) > q(0.975, 29) > q(0.975, 99) > z  # wider with fewer seeds
+    for bad in ((0.0, 3), (1.0, 3), (0.975, 0)):
+        with pytest.raises(ValueError, match="need 0 < p < 1 and df > 0"):
+            q(*bad)
 
 
 def test_seed_ranges() -> None:

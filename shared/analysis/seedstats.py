@@ -20,6 +20,7 @@ the seeds resolve, and some real differences stay "not resolved" until more seed
 from __future__ import annotations
 
 import csv
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -46,25 +47,87 @@ class Interval:
         return self.n >= 2 and math.isfinite(self.lo) and math.isfinite(self.hi)
 
 
+def _betacf(a: float, b: float, x: float) -> float:
+    """The continued fraction of the incomplete beta function (modified Lentz), converging for
+    ``x < (a + 1) / (a + b + 2)``."""
+    tiny, eps = 1e-300, 1e-16
+    c, d = 1.0, 1.0 - (a + b) * x / (a + 1.0)
+    d = 1.0 / (d if abs(d) > tiny else tiny)
+    h = d
+    for m in range(1, 1000):
+        m2 = 2 * m
+        for num in (m * (b - m) * x / ((a + m2 - 1.0) * (a + m2)),
+                    -(a + m) * (a + b + m) * x / ((a + m2) * (a + m2 + 1.0))):
+            d = 1.0 + num * d
+            d = 1.0 / (d if abs(d) > tiny else tiny)
+            c = 1.0 + num / c
+            c = c if abs(c) > tiny else tiny
+            h *= d * c
+        if abs(d * c - 1.0) < eps:
+            break
+    return h
+
+
+def _beta_inc(a: float, b: float, x: float) -> float:
+    """The regularized incomplete beta function ``I_x(a, b)``, 0 <= x <= 1."""
+    if x <= 0.0 or x >= 1.0:
+        return 0.0 if x <= 0.0 else 1.0
+    front = math.exp(math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b) + a * math.log(x) + b * math.log1p(-x))
+    if x < (a + 1.0) / (a + b + 2.0):
+        return front * _betacf(a, b, x) / a
+    return 1.0 - front * _betacf(b, a, 1.0 - x) / b  # I_x(a, b) = 1 - I_(1-x)(b, a)
+
+
+def student_t_cdf(t: float, df: float) -> float:
+    """Student's t distribution with ``df`` degrees of freedom: P(T <= t), through
+    ``P(|T| < t) = I_(t² / (df + t²))(1 / 2, df / 2)`` for ``t² < df`` and
+    ``P(T > |t|) = I_(df / (df + t²))(df / 2, 1 / 2) / 2`` beyond (each argument formed where it
+    keeps its digits)."""
+    t2 = t * t
+    if t2 < df:
+        central = 0.5 * _beta_inc(0.5, 0.5 * df, t2 / (df + t2))
+        return 0.5 + central if t >= 0 else 0.5 - central
+    tail = 0.5 * _beta_inc(0.5 * df, 0.5, df / (df + t2))
+    return 1.0 - tail if t >= 0 else tail
+
+
+@functools.lru_cache(maxsize=256)
+def student_t_quantile(p: float, df: float) -> float:
+    """The ``p`` quantile of Student's t with ``df`` > 0 degrees of freedom (0 < p < 1): the t with
+    :func:`student_t_cdf` ``(t, df) = p``, by bisection of the monotone distribution function."""
+    if not (0.0 < p < 1.0 and df > 0):
+        raise ValueError(f"p = {p!r}, df = {df!r}: need 0 < p < 1 and df > 0")
+    if p < 0.5:
+        return -student_t_quantile(1.0 - p, df)
+    lo, hi = 0.0, 1.0
+    while student_t_cdf(hi, df) < p:
+        lo, hi = hi, 2.0 * hi
+    for _ in range(200):  # each halves the bracket: far below a float's resolution well before 200
+        mid = 0.5 * (lo + hi)
+        if mid in (lo, hi):
+            break
+        if student_t_cdf(mid, df) < p:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
 def band(samples: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per column of ``samples`` (one row per seed): the mean and the bounds of its 95 % Student-t
     interval, as :func:`interval` gives them for one value (NaN bounds with one row)."""
-    from scipy.stats import t as student_t
-
     x = np.asarray(samples, float)
     n = x.shape[0]
     mean = x.mean(axis=0)
     if n < 2:
         nan = np.full_like(mean, math.nan)
         return mean, nan, nan.copy()
-    half = float(student_t.ppf(0.5 + LEVEL / 2, n - 1)) * x.std(axis=0, ddof=1) / math.sqrt(n)
+    half = student_t_quantile(0.5 + LEVEL / 2, n - 1) * x.std(axis=0, ddof=1) / math.sqrt(n)
     return mean, mean - half, mean + half
 
 
 def interval(values: Sequence[float]) -> Interval:
     """Mean, sample std and the 95 % Student-t interval of the mean of ``values`` (finite ones only)."""
-    from scipy.stats import t as student_t  # the analysis extra; only the statistics need it
-
     v = np.array([x for x in values if math.isfinite(x)], dtype=float)
     n = len(v)
     if n == 0:
@@ -73,7 +136,7 @@ def interval(values: Sequence[float]) -> Interval:
     if n == 1:
         return Interval(1, mean, math.nan, math.nan, math.nan)
     std = float(np.std(v, ddof=1))
-    half = float(student_t.ppf(0.5 + LEVEL / 2, n - 1)) * std / math.sqrt(n)
+    half = student_t_quantile(0.5 + LEVEL / 2, n - 1) * std / math.sqrt(n)
     return Interval(n, mean, std, mean - half, mean + half)
 
 

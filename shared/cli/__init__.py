@@ -7,7 +7,6 @@ lazily so that ``teleop stability`` does not pay for importing Zenoh or viser.
 from __future__ import annotations
 
 import importlib
-import importlib.metadata
 import logging
 import os
 import subprocess
@@ -41,6 +40,8 @@ LONG_RUNNING = {"master", "slave", "netem", "router", "web", "record", "replay"}
 
 def version() -> str:
     """``teleop-lab <version>``, plus the git commit when the code runs from a checkout."""
+    import importlib.metadata  # here, not at the top: 30-60 ms that every service's start would pay
+
     try:
         text = f"teleop-lab {importlib.metadata.version('teleop-lab')}"
     except importlib.metadata.PackageNotFoundError:  # run from a tree that was never installed
