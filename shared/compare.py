@@ -37,7 +37,8 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
 SCENARIO = "paper-1dof"
-#: paper-1dof's wall moved in from 0.45 rad, so that most runs touch it, with either operator (contact metrics).
+#: paper-1dof's wall moved in from 0.45 rad, within the swings of either operator (the contact metrics need
+#: contact; the report counts the runs that made it).
 OVERRIDES = {"wall.position": 0.2}
 DELAYS = (0.25, 0.5, 1.0, 2.0)
 SEEDS = 20
@@ -224,6 +225,30 @@ class Comparison:
         return {law: iv for law, iv in ivs.items() if law not in untouched}, untouched
 
 
+def contact_shares(rows: Sequence[dict[str, object]], controllers: Sequence[str]) -> dict[str, tuple[int, int]]:
+    """Per law, how many of its stable runs (every ``T``, kind, operator and seed, the delay-free ones too) had
+    its slave reach the wall (``max_depth`` > 0), and of how many."""
+    shares = {law: (0, 0) for law in controllers}
+    for r in rows:
+        law = str(r["controller"])
+        if r["stable"] and law in shares:
+            touched, total = shares[law]
+            shares[law] = (touched + (float(r["max_depth"]) > 0.0), total + 1)  # type: ignore[arg-type]
+    return shares
+
+
+def contact_sentence(shares: dict[str, tuple[int, int]]) -> str:
+    """How many runs met the wall, in all and per law, and whether that is most of them (over half)."""
+    touched = sum(t for t, _ in shares.values())
+    total = sum(n for _, n in shares.values())
+    if not total:
+        return "no run was stable, so none is known to have met the wall"
+    share = touched / total
+    per_law = ", ".join(f"{law} {t} of {n}" for law, (t, n) in shares.items())
+    return (f"the slave met it in {touched} of {total} stable runs ({share:.0%}: "
+            f"{'most' if share > 0.5 else 'not most'} of them, the criterion being over half; per law: {per_law})")
+
+
 def plot_metric(cmp: Comparison, metric: Metric, path: Path, keep: dict[str, Figure] | None = None) -> None:
     """One panel per channel kind: the seed mean of ``metric`` against ``T`` per law, its 95 % interval as a
     band; solid the force source, dashed the human arm. ``keep``: the Figure, left open, by file name."""
@@ -331,8 +356,10 @@ def plot_energy(energy: dict[sweep.Task, tuple[np.ndarray, np.ndarray]], T: floa
 
 
 def write_report(cmp: Comparison, path: Path, figures: dict[str, str], lowest_energy: dict[str, Lowest], *,
-                 seeds: int, duration: float, quick: bool, provenance: str) -> tuple[int, int]:
-    """``compare.md``. Returns how many verdicts it gave and how many of them one law won outright."""
+                 seeds: int, duration: float, quick: bool, provenance: str,
+                 contact: dict[str, tuple[int, int]]) -> tuple[int, int]:
+    """``compare.md``. ``contact``: :func:`contact_shares` of the runs. Returns how many verdicts it gave and
+    how many of them one law won outright."""
     T = max(cmp.delays)
     hands = ("none", "arm")
     lines = ["# The control laws compared under delay", "",
@@ -340,7 +367,8 @@ def write_report(cmp: Comparison, path: Path, figures: dict[str, str], lowest_en
              f"data: `{figures['summary']}`. Do not edit: rerun it.", "",
              "## The grid", "",
              f"- Scenario `{SCENARIO}` (1-DOF master and slave, a random operator force) with its wall moved in "
-             f"to {OVERRIDES['wall.position']:g} rad (from 0.45) so that most runs touch it, "
+             f"to {OVERRIDES['wall.position']:g} rad (from 0.45), within the operator's swings: "
+             f"{contact_sentence(contact)}; "
              f"{duration:g} s per run, {seeds} seeds per cell; each seed draws the sensors' noise, the channel's "
              "jitter and loss and the operator's random force.",
              f"- Laws: {', '.join(cmp.controllers)} (docs/baselines.md: how each is tuned).",
@@ -499,7 +527,8 @@ def main(argv: list[str] | None = None) -> int:
     lowest = plot_energy(res.energy, largest, figdir / "energy_time.png")
     figures["energy_time"] = f"{rel}/energy_time.png"
     made, won = write_report(cmp, args.out / "compare.md", figures, lowest, seeds=len(seeds), duration=duration,
-                             quick=args.quick, provenance=provenance())
+                             quick=args.quick, provenance=provenance(),
+                             contact=contact_shares(res.rows, cmp.controllers))
     print(f"wrote {args.out / 'compare.md'} ({grid.size} runs, {len(res.failed)} failed; {won} of {made} verdicts "
           f"name one law) and {len(COMPARED) + 1} figures and summary.csv to {figdir}")
     return 0 if not res.failed else 1
