@@ -324,7 +324,17 @@ def main() -> None:
     runs = {"`teleop demo --headless`": demo("--headless"), "`teleop demo` with the web UI (no browser)": demo()}
     text = report(fl, runs, load0, os.getloadavg()[0], time.monotonic() - t0)
     print(text)
-    (ROOT / "docs" / "benchmarks.md").write_text(text)
+    out = ROOT / "docs" / "benchmarks.md"
+    out.write_text(text.rstrip() + "\n" + kept_sections(out.read_text() if out.exists() else "", text))
+
+
+def kept_sections(old: str, mine: str) -> str:
+    """The sections of ``old`` that other benchmarks wrote (e.g. bench/sweep_scale.py's "Sweep scaling"):
+    every ``## `` section from the first whose heading this report does not have, kept as it is."""
+    own = {line for line in mine.splitlines() if line.startswith("## ")}
+    lines = old.splitlines()
+    start = next((i for i, line in enumerate(lines) if line.startswith("## ") and line not in own), len(lines))
+    return "".join("\n" + line for line in lines[start:]) + ("\n" if start < len(lines) else "")
 
 
 if __name__ == "__main__":
