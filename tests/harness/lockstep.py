@@ -118,8 +118,7 @@ def run_cases(session: zenoh.Session, endpoint: str, cases: list[Case], log_dir:
                 if not run.done():
                     why = f"exited: {[p.args[3] for p in dead]}" if dead else f"no message for {stall_s:g} s"
                     run.error = f"{len(run.master)}/{run.steps} master and {len(run.slave)} slave messages; {why}"
-                for p in run.procs:
-                    procs.stop(p)
+                procs.stop_all(run.procs)
                 for s in run.subs:
                     s.undeclare()
                 running.remove(run)

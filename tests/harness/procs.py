@@ -6,6 +6,7 @@ import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -37,13 +38,27 @@ def kill(proc: subprocess.Popen, sig: int = signal.SIGKILL) -> None:
 
 def stop(proc: subprocess.Popen, timeout: float = 10.0) -> int:
     """SIGTERM, then SIGKILL after ``timeout`` s; returns the exit status."""
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGTERM)
+    return stop_all([proc], timeout)[0]
+
+
+def stop_all(procs: list[subprocess.Popen], timeout: float = 10.0) -> list[int]:
+    """SIGTERM to every one at once, then SIGKILL to any still running ``timeout`` s later; their exit statuses.
+
+    At once: each takes a fraction of a second to close its session, and one after the other they add up.
+    """
+    for proc in procs:
+        if proc.poll() is None:
+            try:
+                os.killpg(proc.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+    deadline = time.monotonic() + timeout
+    for proc in procs:
         try:
-            proc.wait(timeout)
+            proc.wait(max(deadline - time.monotonic(), 0.0))
         except subprocess.TimeoutExpired:
             kill(proc)
-    return proc.returncode
+    return [proc.returncode for proc in procs]
 
 
 def services_on_port(port: int) -> list[int]:
