@@ -83,6 +83,14 @@ def peek_header(payload: bytes) -> Header:
 TASK_FIELDS = frozenset({"f_h", "f_e_echo", "f_e", "target", "amplitude"})
 
 
+def _fields_getter(names: list[str]) -> Callable[[Any], tuple[Any, ...]]:
+    """The fields ``names`` of a message as a tuple, in one C call (``attrgetter`` gives a bare value for one
+    name, and needs at least one)."""
+    if len(names) > 1:
+        return operator.attrgetter(*names)
+    return lambda msg: tuple(getattr(msg, name) for name in names)
+
+
 class MessageDecoder(Generic[M]):
     """Validating decoder for one message type.
 
@@ -106,9 +114,8 @@ class MessageDecoder(Generic[M]):
                 self._vectors.append((f.name, self.m if f.name in TASK_FIELDS else self.n, f.default == ()))
         self._valid_lengths: tuple[int, ...] | None = None  # the vector lengths last found valid
         # Every checked field in one C call per message (a 1 kHz site decodes one message a tick).
-        self._get_floats = operator.attrgetter(*self._floats) if len(self._floats) > 1 else None
-        self._get_vectors = operator.attrgetter(*(name for name, _, _ in self._vectors)) if len(self._vectors) > 1 \
-            else None
+        self._get_floats = _fields_getter(self._floats)
+        self._get_vectors = _fields_getter([name for name, _, _ in self._vectors])
 
     def decode(self, payload: bytes) -> M:
         """Decode and validate ``payload``.
@@ -130,16 +137,14 @@ class MessageDecoder(Generic[M]):
             raise DecodeError(kind, f"{self.cls.__name__}: {e}") from None
         if msg.version != SCHEMA_VERSION:
             raise DecodeError("version", f"version {msg.version} != {SCHEMA_VERSION}")
-        floats = (self._get_floats(msg) if self._get_floats is not None
-                  else tuple(getattr(msg, name) for name in self._floats))
+        floats = self._get_floats(msg)
         # A sum is finite when every term is: one C call for the usual case; only a sum that is not
         # (a non-finite term, or finite terms that overflowed) is looked at term by term.
         if not _isfinite(sum(floats)):
             for name, x in zip(self._floats, floats, strict=True):
                 if not _isfinite(x):
                     raise DecodeError("nonfinite", f"{self.cls.__name__}.{name} is not finite")
-        vectors = (self._get_vectors(msg) if self._get_vectors is not None
-                   else tuple(getattr(msg, name) for name, _, _ in self._vectors))
+        vectors = self._get_vectors(msg)
         lengths = tuple(map(len, vectors))
         if lengths != self._valid_lengths:  # a sender's messages all have the same lengths
             for (name, n, may_be_empty), v in zip(self._vectors, vectors, strict=True):

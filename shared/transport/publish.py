@@ -116,6 +116,8 @@ class PayloadQueue:
 
     def take_overflow(self) -> int:
         """How many payloads the backlog bound dropped since the last call."""
+        if not self.overflow:  # the usual case, without the lock: a count raised meanwhile is taken next call
+            return 0
         with self._lock:
             lost, self.overflow = self.overflow, 0
         return lost

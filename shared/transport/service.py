@@ -108,8 +108,6 @@ class SimClock:
 
 def drain(ctx: ServiceContext, queue: PayloadQueue, what: str) -> list[tuple[float, bytes]]:
     """``queue.drain()``, counting as drops what its backlog bound threw away before this tick."""
-    if not queue.overflow and not len(queue):
-        return []  # the tick's usual case: no lock taken, no list built
     for _ in range(queue.take_overflow()):
         ctx.drops.drop("overflow", f"{what}: backlog full")
     return queue.drain()
