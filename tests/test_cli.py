@@ -361,6 +361,9 @@ def test_experiment_and_report_refuse_an_out_that_is_a_file_before_running(tmp_p
 # and data on a new link (eclipse-zenoh/zenoh#2529), not a line of ours and not a stop (seen once, in
 # the CI run of stop 25).
 ZENOH_LINK_RACE = "zenoh::api::session: Received Data for unknown expr_id"
+# Zenoh's start-up, when its connection to the router took longer than the scouting delay (500 ms): on a
+# loaded host (the CI run of stop 28, with the test image building beside it), not a stop, not a line of ours.
+ZENOH_SLOW_START = "zenoh::net::runtime::orchestrator: Scouting delay elapsed before start conditions are met"
 
 
 def test_netem_stops_without_error_lines_and_logs_no_colour_codes_into_files(tmp_path: Path) -> None:
@@ -379,7 +382,7 @@ def test_netem_stops_without_error_lines_and_logs_no_colour_codes_into_files(tmp
             assert any("zenoh::" in line for line in lines)  # Zenoh's logger did write into the file
             assert not [line for line in lines if "\x1b[" in line]
             assert not [line for line in lines if (" ERROR " in line or " WARN " in line)
-                        and ZENOH_LINK_RACE not in line], lines
+                        and ZENOH_LINK_RACE not in line and ZENOH_SLOW_START not in line], lines
             assert lines[-1].endswith("netem INFO stopped")
     finally:
         st.close()
