@@ -209,3 +209,16 @@ def test_a_copy_of_the_sources_elsewhere_loads_the_compiled_steps(tmp_path: Path
                          timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.split() == [str(other / "site_step.py"), "False"], out.stdout  # loaded, not compiled
+
+
+def test_loading_the_compiled_steps_leaves_scipy_linalg_unimported(tmp_path: Path) -> None:
+    """Numba's probe for SciPy's BLAS is skipped (shared/blocks/__init__.py): a site's compiled steps
+    load and run without ``scipy.linalg``, which SciPy is installed beside (yourdfpy needs it) but
+    no compiled step calls; a later import of it still works."""
+    import scipy  # noqa: F401  # installed: otherwise the check below could not fail
+
+    code = ("import sys; from teleop_lab.shared.loop import warm_up; warm_up(); "
+            "print('scipy.linalg' in sys.modules); import scipy.linalg; print(scipy.linalg.norm([3.0, 4.0]))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["False", "5.0"], out.stdout

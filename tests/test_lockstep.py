@@ -57,7 +57,7 @@ def test_the_matrix_covers_every_scenario_and_controller() -> None:
     assert {c.load().channel.profile.kind for c in CASES} == {"constant", "ramps", "sine"}
 
 
-# The first case's set-up runs the whole matrix (156 s here, idle): on a host several times slower,
+# The first case's set-up runs the whole matrix (38-42 s here, idle): on a host several times slower,
 # or one shared with other work, the 15-min bound per test (pyproject.toml) would be short. A run
 # itself is given up only when it makes no progress for two minutes (tests/harness/lockstep.py).
 @pytest.mark.timeout(2400)
@@ -65,6 +65,7 @@ def test_the_matrix_covers_every_scenario_and_controller() -> None:
 def test_distributed_lockstep_equals_in_process(runs: dict[Case, lockstep.Run], case: Case) -> None:
     run = runs[case]
     assert not run.error, run.error
+    assert run.codes == [0, 0, 0], f"exit statuses of netem, slave, master: {run.codes}"
     want_m, want_s = lockstep.in_process(case)
     assert not run.master.conflicts and not run.slave.conflicts, "a repeated step was answered differently"
     got_m, got_s = run.master.messages(), run.slave.messages()

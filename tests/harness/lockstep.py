@@ -8,7 +8,6 @@ bytes that crossed Zenoh, to be compared with the in-process loop's.
 from __future__ import annotations
 
 import json
-import subprocess
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,7 +20,7 @@ from teleop_lab.shared.loop import build
 from teleop_lab.shared.scenario import Scenario, load
 from teleop_lab.shared.transport.keys import Keys
 from teleop_lab.shared.transport.lockstep import SeqStream
-from tests.harness import procs
+from tests.harness import forkserver, procs
 
 
 @dataclass(frozen=True)
@@ -77,9 +76,10 @@ class Run:
     steps: int
     master: SeqStream = field(default_factory=SeqStream)
     slave: SeqStream = field(default_factory=SeqStream)
-    procs: list[subprocess.Popen] = field(default_factory=list)
+    procs: list[forkserver.Forked] = field(default_factory=list)
     subs: list[zenoh.Subscriber] = field(default_factory=list)
     error: str = ""
+    codes: list[int] = field(default_factory=list)  # the exit statuses of netem, slave and master
     started: float = field(default_factory=time.monotonic)
     progress: tuple[int, float] = (0, 0.0)  # (messages seen, when that count was first seen)
 
@@ -118,7 +118,7 @@ def run_cases(session: zenoh.Session, endpoint: str, cases: list[Case], log_dir:
                 if not run.done():
                     why = f"exited: {[p.args[3] for p in dead]}" if dead else f"no message for {stall_s:g} s"
                     run.error = f"{len(run.master)}/{run.steps} master and {len(run.slave)} slave messages; {why}"
-                procs.stop_all(run.procs)
+                run.codes = procs.stop_all(run.procs)
                 for s in run.subs:
                     s.undeclare()
                 running.remove(run)
@@ -135,7 +135,7 @@ def _start(session: zenoh.Session, endpoint: str, case: Case, prefix: str, log_d
     common = ["-e", endpoint, "--prefix", prefix]
     log = log_dir / prefix
     log.mkdir(parents=True, exist_ok=True)
-    run.procs = [procs.start(log, "netem", *common, *netem_args(sc)),
-                 procs.start(log, "slave", *common, *site_args(case)),
-                 procs.start(log, "master", *common, *site_args(case))]
+    run.procs = [forkserver.start(log, "netem", *common, *netem_args(sc)),
+                 forkserver.start(log, "slave", *common, *site_args(case)),
+                 forkserver.start(log, "master", *common, *site_args(case))]
     return run

@@ -8,8 +8,21 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any, Protocol
 
 ROOT = Path(__file__).resolve().parents[2]
+
+
+class Process(Protocol):
+    """What the harness uses of a started service: a :class:`subprocess.Popen`, or a fork of
+    :mod:`tests.harness.forkserver`."""
+
+    pid: int
+    args: Any
+
+    def poll(self) -> int | None: ...
+
+    def wait(self, timeout: float | None = None) -> int: ...
 
 
 def start(log_dir: Path, name: str, *args: str, command: str | None = None,
@@ -26,7 +39,7 @@ def log_lines(log_dir: Path, name: str) -> list[str]:
     return path.read_text(errors="replace").splitlines() if path.exists() else []
 
 
-def kill(proc: subprocess.Popen, sig: int = signal.SIGKILL) -> None:
+def kill(proc: Process, sig: int = signal.SIGKILL) -> None:
     """Send ``sig`` to the process group of ``proc`` (if it still runs) and reap it."""
     if proc.poll() is None:
         try:
@@ -36,12 +49,12 @@ def kill(proc: subprocess.Popen, sig: int = signal.SIGKILL) -> None:
     proc.wait()
 
 
-def stop(proc: subprocess.Popen, timeout: float = 10.0) -> int:
+def stop(proc: Process, timeout: float = 10.0) -> int:
     """SIGTERM, then SIGKILL after ``timeout`` s; returns the exit status."""
     return stop_all([proc], timeout)[0]
 
 
-def stop_all(procs: list[subprocess.Popen], timeout: float = 10.0) -> list[int]:
+def stop_all(procs: list[Process], timeout: float = 10.0) -> list[int]:
     """SIGTERM to every one at once, then SIGKILL to any still running ``timeout`` s later; their exit statuses.
 
     At once: each takes a fraction of a second to close its session, and one after the other they add up.
