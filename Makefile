@@ -17,10 +17,15 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/teleop demo
 
+# Two pytest workers, each running whole test files (module fixtures such as the lockstep matrix run
+# once): most tests wait on real time (browsers, containers, restarts), so two of them share the
+# 2 cores here; serial, the suite took 937 s where two workers took 620 s (docs/testing.md).
+PYTEST_WORKERS ?= 2
+
 test: $(STAMP)
 	bash scripts/system-deps.sh
 	$(VENV)/bin/ruff check .
-	$(VENV)/bin/pytest
+	$(VENV)/bin/pytest -n $(PYTEST_WORKERS) --dist loadfile
 
 bench: $(STAMP)
 	$(VENV)/bin/python bench/realtime_factor.py

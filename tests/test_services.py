@@ -111,6 +111,8 @@ def test_realtime_delay_is_a_floor_and_nothing_is_lost(stack: Callable[..., Stac
     # Until 500 have come, however long a starved host takes (a loaded fresh-clone run saw 290 in 4 s).
     wait_for(lambda: len(ages) >= 500, 120.0)
     sub.undeclare()
+    # The proxy's stats come once a second: the 500 can all have come before its first.
+    assert wait_for(lambda: s.stats.get("netem"), 30.0), "no stats from netem"
     netem = s.stats.get("netem")[-1]["master/state"]
     # Whatever the host: never early, and the proxy dropped nothing it was not told to.
     assert len(ages) >= 500 and min(ages) >= DELAY

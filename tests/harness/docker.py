@@ -10,6 +10,7 @@ stack only waits for what is left of it. An unchanged tree reuses its image with
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import os
 import shutil
@@ -94,9 +95,20 @@ def source_digest(base: str) -> str:
     return h.hexdigest()[:12]
 
 
+#: Held while an image is made: another test session on this machine (a second pytest worker)
+#: waits for it, then finds the image made, instead of building the same one beside it.
+BUILD_LOCK = Path(os.environ.get("TMPDIR", "/tmp")) / "teleop-lab-image-build.lock"
+
+
 def build_image() -> str:
     if os.environ.get("TELEOP_TEST_IMAGE"):  # an image built beforehand, e.g. by `docker compose build`
         return os.environ["TELEOP_TEST_IMAGE"]
+    with open(BUILD_LOCK, "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        return _build_image()
+
+
+def _build_image() -> str:
     base = base_image()
     tag = f"{IMAGE_REPO}:test-{source_digest(base)}"
     if image_exists(tag):
