@@ -13,6 +13,9 @@ name, and checks from inside each site, with a small Zenoh client run in the sit
   experiment's with that channel, bit for bit;
 * the delay changes at run time through the proxy's queryable (then it holds exactly the new T);
 * with netem stopped, nothing crosses and nothing steps; restarted, the run goes on.
+* the lockstep matrix of tests/test_lockstep.py (every scenario and law, with and without jitter
+  and loss, 88 runs), each run's services forked in the three containers, through the two routers:
+  byte for byte the in-process loop's messages.
 
 Everything is brought down in a ``finally``, whatever failed. Where no engine answers, the test
 is skipped with the reason. The probe and the checks are ``tests/harness/sites.py``'s.
@@ -43,6 +46,7 @@ from tests.harness.sites import (
     Runner,
     check_link_cut,
     check_lockstep_run,
+    check_matrix_across_sites,
     check_runtime_delay,
     check_unreachable,
     finish,
@@ -188,6 +192,36 @@ def test_compose_two_sites_through_netem(stack: Stack) -> None:
     resumed = wait_resumed(stack.runner("slave"), s_ep)
     print(f"slave resumed {resumed:.1f} s after netem restarted; checks took {time.monotonic() - t0:.0f} s")
     print(f"report: {json.dumps(report)}")
+
+
+# Paced: the stack's own lockstep run (prefix teleop) goes on beside the matrix at 50 steps a
+# second, so that it takes little of the two cores.
+MATRIX_PACE = 0.05
+
+
+@pytest.mark.docker
+@pytest.mark.timeout(2400)
+def test_compose_lockstep_matrix_equals_in_process() -> None:
+    """Every case of the lockstep matrix (tests/test_lockstep.py's: every built-in scenario and law,
+    without and with 20 ms jitter and 5 % loss, split, ramped and sine delays), each run under its
+    own prefix through the stack's two routers: its master in the master site's container, its
+    slave in the slave's, its proxy in netem's (the only container on both networks), each a fork
+    of a fork server there, heard by a client at each site. Byte for byte the in-process loop's
+    messages, every step, and each service exits 0 when stopped."""
+    with compose_up(["docker-compose.yml"], {"TELEOP_PACE": str(MATRIX_PACE)}) as st:
+        # TELEOP_PACE=0: the stack's pace is in the containers' environment, and the forks would take it.
+        python = {n: ["docker", "exec", "-i", "-e", "TELEOP_PACE=0", st.container(n), "python3"]
+                  for n in ("netem", "master", "slave")}
+        check_matrix_across_sites(
+            python, "tcp/router_m:7447", "tcp/router_s:7447", "/tmp/lockstep",
+            lambda prefix, name: st_exec(st, name, "tail", "-n", "5", f"/tmp/lockstep/{prefix}/{name}.log"),
+            ["--cfg", "scouting/gossip/enabled:false"])
+
+
+def st_exec(st: Stack, service: str, *argv: str) -> str:
+    """What ``argv`` prints in ``service``'s container (its error output if it fails)."""
+    out = _run(["docker", "exec", st.container(service), *argv], check=False)
+    return out.stdout if out.returncode == 0 else out.stderr
 
 
 @pytest.fixture

@@ -9,45 +9,19 @@ from collections.abc import Iterator
 import pytest
 
 from teleop_lab.shared.factory import CONTROLLERS
-from teleop_lab.shared.scenario import builtin_names, load
+from teleop_lab.shared.scenario import builtin_names
 from tests.harness import lockstep
 from tests.harness.lockstep import Case
 from tests.harness.router import running_router
 
-DURATION = 0.4  # s: past the start-up hold and a 50 ms delay; every law has acted
-JITTER_LOSS = (("channel.jitter", 0.02), ("channel.loss", 0.05))
-
-
-def _cases() -> list[Case]:
-    out = []
-    for name in builtin_names():
-        # The scenario's delay, capped so that the short run sees the slave follow; paper-1dof keeps
-        # T = 0, which steps the sites one after the other within a step.
-        delay = min(load(name).channel.delay, 0.05)
-        base = (("duration", DURATION), ("channel.delay", delay))
-        for c in CONTROLLERS:
-            out += [Case(name, c, base), Case(name, c, base + JITTER_LOSS)]
-    # The paper's T1 != T2: each direction its own delay, also with jitter and loss.
-    split = (("duration", DURATION), ("channel.delay_forward", 0.05), ("channel.delay_back", 0.02))
-    # A delay that changes in time: a ramp that rises and falls (a falling delay queues messages),
-    # and a sine about 30 ms on the slave's messages only, jitter and loss on top.
-    ramps = (("duration", DURATION), ("channel.delay", 0.03), ("channel.profile.kind", "ramps"),
-             ("channel.profile.points", ((0.0, 0.01), (0.2, 0.06), (0.3, 0.005))))
-    sine = (("duration", DURATION), ("channel.delay", 0.03), ("channel.delay_forward", 0.02),
-            ("channel.profile.kind", "sine"), ("channel.profile.amplitude", 0.02),
-            ("channel.profile.frequency_hz", 5.0))
-    return out + [Case("paper-2dof-random", "ismc", split), Case("paper-2dof-random", "ismc", split + JITTER_LOSS),
-                  Case("paper-2dof-random", "ismc", ramps), Case("paper-2dof-random", "wave", sine + JITTER_LOSS)]
-
-
-CASES = _cases()
+CASES = lockstep.matrix_cases()
 
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[Case, lockstep.Run]]:
     log_dir = tmp_path_factory.mktemp("lockstep")
     with running_router(log_dir) as (endpoint, _, session):
-        yield lockstep.run_cases(session, endpoint, CASES, log_dir)
+        yield lockstep.run_cases(lockstep.HostSites(session, endpoint, log_dir), CASES)
 
 
 def test_the_matrix_covers_every_scenario_and_controller() -> None:
@@ -63,14 +37,4 @@ def test_the_matrix_covers_every_scenario_and_controller() -> None:
 @pytest.mark.timeout(2400)
 @pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
 def test_distributed_lockstep_equals_in_process(runs: dict[Case, lockstep.Run], case: Case) -> None:
-    run = runs[case]
-    assert not run.error, run.error
-    assert run.codes == [0, 0, 0], f"exit statuses of netem, slave, master: {run.codes}"
-    want_m, want_s = lockstep.in_process(case)
-    assert not run.master.conflicts and not run.slave.conflicts, "a repeated step was answered differently"
-    got_m, got_s = run.master.messages(), run.slave.messages()
-    assert len(got_m) == len(want_m) and len(got_s) == len(want_s)
-    # Bytes of the msgpack encoding: equal bytes are equal fields, bit for bit (floats as float64).
-    bad_m = [k for k, (a, b) in enumerate(zip(got_m, want_m, strict=True)) if a != b]
-    bad_s = [k for k, (a, b) in enumerate(zip(got_s, want_s, strict=True)) if a != b]
-    assert not bad_m and not bad_s, f"master differs at steps {bad_m[:5]}, slave at {bad_s[:5]}"
+    lockstep.check_equal(runs[case])

@@ -10,6 +10,8 @@ hosts, on the lockstep clock (``TELEOP_CLOCK=lockstep``), and the checks are tho
 ``tests/test_compose.py`` (``tests/harness/sites.py``): the layout, every step once and equal to the
 in-process experiment's, the delay exact in steps, changed at run time, netem stopped -> nothing
 crosses and nothing steps, restarted -> the run goes on.
+The lockstep matrix of tests/test_lockstep.py runs across the three hosts too, each run's services
+forked on their hosts (tests/harness/forkserver.py), byte for byte the in-process loop's messages.
 
 The addresses exist only inside the namespaces this test creates, so nothing leaves the machine,
 and several runs at once do not clash. A fixture finalizer kills every process and deletes the
@@ -41,6 +43,7 @@ from tests.harness.sites import (
     Runner,
     check_link_cut,
     check_lockstep_run,
+    check_matrix_across_sites,
     check_runtime_delay,
     check_unreachable,
     contiguous,
@@ -211,6 +214,22 @@ def test_three_hosts_through_netem(hosts: Hosts) -> None:
     resumed = wait_resumed(h.runner("slave"), S_EP)
     print(f"slave resumed {resumed:.1f} s after netem restarted; test took {time.monotonic() - t0:.0f} s")
     print(f"report: {report}")
+
+
+def test_three_hosts_lockstep_matrix_equals_in_process(hosts: Hosts) -> None:
+    """Every case of the lockstep matrix (tests/test_lockstep.py's), each run under its own prefix
+    across the three hosts: its master on the master host, its slave on the slave host, its proxy
+    on the proxy host, each a fork of a fork server on that host, heard by a client at each site.
+    Byte for byte the in-process loop's messages, every step, and each service exits 0 when stopped."""
+    h = hosts
+    h.start("master", "router_m", "router", "-l", M_EP, *NO_GOSSIP)
+    h.start("slave", "router_s", "router", "-l", S_EP, *NO_GOSSIP)
+    python = {name: ["ip", "netns", "exec", h.ns[host], sys.executable]
+              for name, host in (("netem", "proxy"), ("master", "master"), ("slave", "slave"))}
+    logs = h.logs / "matrix"
+    check_matrix_across_sites(
+        python, M_EP, S_EP, str(logs),
+        lambda prefix, name: (logs / prefix / f"{name}.log").read_text(errors="replace")[-800:], NO_GOSSIP)
 
 
 def zenoh_file(path: Path, tls: dict[str, object]) -> Path:

@@ -101,7 +101,10 @@ class SeqStream:
         self.conflicts: list[int] = []
 
     def __call__(self, sample: zenoh.Sample) -> None:
-        payload = sample.payload.to_bytes()
+        self.add(sample.payload.to_bytes())
+
+    def add(self, payload: bytes) -> None:
+        """One message, however it came (a Zenoh sample's payload, a probe's line)."""
         try:
             seq = peek_header(payload).seq
         except DecodeError:

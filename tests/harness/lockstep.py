@@ -9,15 +9,17 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 
 import zenoh
 
 from teleop_lab.shared.codec import encode
-from teleop_lab.shared.factory import delay_profile
+from teleop_lab.shared.factory import CONTROLLERS, delay_profile
 from teleop_lab.shared.loop import build
-from teleop_lab.shared.scenario import Scenario, load
+from teleop_lab.shared.scenario import Scenario, builtin_names, load
 from teleop_lab.shared.transport.keys import Keys
 from teleop_lab.shared.transport.lockstep import SeqStream
 from tests.harness import forkserver, procs
@@ -38,6 +40,35 @@ class Case:
     def id(self) -> str:
         extra = ",".join(f"{k.removeprefix('channel.')}={v}" for k, v in self.overrides if k != "duration")
         return f"{self.scenario}-{self.controller}" + (f"[{extra}]" if extra else "")
+
+
+DURATION = 0.4  # s: past the start-up hold and a 50 ms delay; every law has acted
+JITTER_LOSS = (("channel.jitter", 0.02), ("channel.loss", 0.05))
+
+
+def matrix_cases() -> list[Case]:
+    """Every built-in scenario with every law, without and with jitter and loss; split, ramped
+    and sine delays."""
+    out = []
+    for name in builtin_names():
+        # The scenario's delay, capped so that the short run sees the slave follow; paper-1dof keeps
+        # T = 0, which steps the sites one after the other within a step.
+        delay = min(load(name).channel.delay, 0.05)
+        base = (("duration", DURATION), ("channel.delay", delay))
+        for c in CONTROLLERS:
+            out += [Case(name, c, base), Case(name, c, base + JITTER_LOSS)]
+    # The paper's T1 != T2: each direction its own delay, also with jitter and loss.
+    split = (("duration", DURATION), ("channel.delay_forward", 0.05), ("channel.delay_back", 0.02))
+    # A delay that changes in time: a ramp that rises and falls (a falling delay queues messages),
+    # and a sine about 30 ms on the slave's messages only, jitter and loss on top.
+    ramps = (("duration", DURATION), ("channel.delay", 0.03), ("channel.profile.kind", "ramps"),
+             ("channel.profile.points", ((0.0, 0.01), (0.2, 0.06), (0.3, 0.005))))
+    sine = (("duration", DURATION), ("channel.delay", 0.03), ("channel.delay_forward", 0.02),
+            ("channel.profile.kind", "sine"), ("channel.profile.amplitude", 0.02),
+            ("channel.profile.frequency_hz", 5.0))
+    return out + [Case("paper-2dof-random", "ismc", split), Case("paper-2dof-random", "ismc", split + JITTER_LOSS),
+                  Case("paper-2dof-random", "ismc", ramps), Case("paper-2dof-random", "wave", sine + JITTER_LOSS)]
+
 
 
 def netem_args(sc: Scenario) -> list[str]:
@@ -69,6 +100,33 @@ def in_process(case: Case) -> tuple[list[bytes], list[bytes]]:
     return ms, ss
 
 
+class Sites(Protocol):
+    """Where a run's three services start, and how the test hears the sites' messages."""
+
+    def start(self, prefix: str, name: str, args: list[str]) -> procs.Process:
+        """Start ``teleop <name>`` for the run under ``prefix`` with ``args`` (its transport flags added)."""
+        ...
+
+    def subscribe(self, key: str, stream: SeqStream) -> Callable[[], None]:
+        """Feed ``stream`` every message on ``key``; returns what undeclares it."""
+        ...
+
+
+class HostSites:
+    """The services as forks of this host's fork server, on one router; this test's session listens."""
+
+    def __init__(self, session: zenoh.Session, endpoint: str, log_dir: Path) -> None:
+        self.session, self.endpoint, self.log_dir = session, endpoint, log_dir
+
+    def start(self, prefix: str, name: str, args: list[str]) -> procs.Process:
+        log = self.log_dir / prefix
+        log.mkdir(parents=True, exist_ok=True)
+        return forkserver.start(log, name, "-e", self.endpoint, "--prefix", prefix, *args)
+
+    def subscribe(self, key: str, stream: SeqStream) -> Callable[[], None]:
+        return self.session.declare_subscriber(key, stream).undeclare
+
+
 @dataclass
 class Run:
     case: Case
@@ -76,8 +134,8 @@ class Run:
     steps: int
     master: SeqStream = field(default_factory=SeqStream)
     slave: SeqStream = field(default_factory=SeqStream)
-    procs: list[forkserver.Forked] = field(default_factory=list)
-    subs: list[zenoh.Subscriber] = field(default_factory=list)
+    procs: list[procs.Process] = field(default_factory=list)
+    unsubscribe: list[Callable[[], None]] = field(default_factory=list)
     error: str = ""
     codes: list[int] = field(default_factory=list)  # the exit statuses of netem, slave and master
     started: float = field(default_factory=time.monotonic)
@@ -94,22 +152,19 @@ class Run:
         return now - self.progress[1] > stall_s
 
 
-def run_cases(session: zenoh.Session, endpoint: str, cases: list[Case], log_dir: Path, *, parallel: int = 3,
-              stall_s: float = 120.0) -> dict[Case, Run]:
+def run_cases(sites: Sites, cases: list[Case], *, parallel: int = 3, stall_s: float = 120.0) -> dict[Case, Run]:
     """Run every case in lockstep (``parallel`` at a time) and return what each published.
 
     A run is given up (its ``error`` says how far it got) only when one of its processes exits or
     no message of it came for ``stall_s`` of wall time: a slow host makes the matrix slower, never
-    red (the services' start-up is counted in that span: imports and the compiled steps' load).
+    red (the services' start-up is counted in that span).
     """
     pending, running, finished = list(cases), [], {}
     i = 0
     while pending or running:
         while pending and len(running) < parallel:
-            case = pending.pop(0)
-            run = _start(session, endpoint, case, f"ls{i}", log_dir)
+            running.append(_start(sites, pending.pop(0), f"ls{i}"))
             i += 1
-            running.append(run)
         time.sleep(0.05)
         now = time.monotonic()
         for run in list(running):
@@ -119,23 +174,33 @@ def run_cases(session: zenoh.Session, endpoint: str, cases: list[Case], log_dir:
                     why = f"exited: {[p.args[3] for p in dead]}" if dead else f"no message for {stall_s:g} s"
                     run.error = f"{len(run.master)}/{run.steps} master and {len(run.slave)} slave messages; {why}"
                 run.codes = procs.stop_all(run.procs)
-                for s in run.subs:
-                    s.undeclare()
+                for undeclare in run.unsubscribe:
+                    undeclare()
                 running.remove(run)
                 finished[run.case] = run
     return finished
 
 
-def _start(session: zenoh.Session, endpoint: str, case: Case, prefix: str, log_dir: Path) -> Run:
+def _start(sites: Sites, case: Case, prefix: str) -> Run:
     sc = case.load()
     k = Keys(prefix)
     run = Run(case, prefix, int(round(sc.duration / sc.dt)))
-    run.subs = [session.declare_subscriber(k.master_state, run.master),
-                session.declare_subscriber(k.slave_state, run.slave)]
-    common = ["-e", endpoint, "--prefix", prefix]
-    log = log_dir / prefix
-    log.mkdir(parents=True, exist_ok=True)
-    run.procs = [forkserver.start(log, "netem", *common, *netem_args(sc)),
-                 forkserver.start(log, "slave", *common, *site_args(case)),
-                 forkserver.start(log, "master", *common, *site_args(case))]
+    run.unsubscribe = [sites.subscribe(k.master_state, run.master), sites.subscribe(k.slave_state, run.slave)]
+    run.procs = [sites.start(prefix, "netem", netem_args(sc)), sites.start(prefix, "slave", site_args(case)),
+                 sites.start(prefix, "master", site_args(case))]
     return run
+
+
+def check_equal(run: Run, logs: str = "") -> None:
+    """The run's master and slave messages are the in-process loop's, byte for byte, every step,
+    and its three services exited 0 when stopped (``logs``: what to show if not)."""
+    assert not run.error, run.error + logs
+    assert run.codes == [0, 0, 0], f"exit statuses of netem, slave, master: {run.codes}" + logs
+    want_m, want_s = in_process(run.case)
+    assert not run.master.conflicts and not run.slave.conflicts, "a repeated step was answered differently"
+    got_m, got_s = run.master.messages(), run.slave.messages()
+    assert len(got_m) == len(want_m) and len(got_s) == len(want_s)
+    # Bytes of the msgpack encoding: equal bytes are equal fields, bit for bit (floats as float64).
+    bad_m = [k for k, (a, b) in enumerate(zip(got_m, want_m, strict=True)) if a != b]
+    bad_s = [k for k, (a, b) in enumerate(zip(got_s, want_s, strict=True)) if a != b]
+    assert not bad_m and not bad_s, f"master differs at steps {bad_m[:5]}, slave at {bad_s[:5]}"

@@ -39,13 +39,22 @@ def log_lines(log_dir: Path, name: str) -> list[str]:
     return path.read_text(errors="replace").splitlines() if path.exists() else []
 
 
+def signal_group(proc: Process, sig: int) -> None:
+    """``sig`` to the process group of ``proc`` (a fork in a container: through its fork server)."""
+    send = getattr(proc, "signal_group", None)
+    if send is not None:
+        send(sig)
+        return
+    try:
+        os.killpg(proc.pid, sig)
+    except ProcessLookupError:
+        pass
+
+
 def kill(proc: Process, sig: int = signal.SIGKILL) -> None:
     """Send ``sig`` to the process group of ``proc`` (if it still runs) and reap it."""
     if proc.poll() is None:
-        try:
-            os.killpg(proc.pid, sig)
-        except ProcessLookupError:
-            pass
+        signal_group(proc, sig)
     proc.wait()
 
 
@@ -61,10 +70,7 @@ def stop_all(procs: list[Process], timeout: float = 10.0) -> list[int]:
     """
     for proc in procs:
         if proc.poll() is None:
-            try:
-                os.killpg(proc.pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
+            signal_group(proc, signal.SIGTERM)
     deadline = time.monotonic() + timeout
     for proc in procs:
         try:
@@ -72,6 +78,18 @@ def stop_all(procs: list[Process], timeout: float = 10.0) -> list[int]:
         except subprocess.TimeoutExpired:
             kill(proc)
     return [proc.returncode for proc in procs]
+
+
+def end_by_stdin(proc: subprocess.Popen, timeout: float = 30.0) -> int:
+    """Close ``proc``'s stdin (the end of its input is its signal to end), wait for it, kill it after
+    ``timeout`` s; its exit status."""
+    if proc.stdin is not None:
+        proc.stdin.close()
+    try:
+        return proc.wait(timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return proc.wait()
 
 
 def services_on_port(port: int) -> list[int]:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import base64
 import json
 import subprocess
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -23,6 +24,8 @@ from teleop_lab.shared.loop import build
 from teleop_lab.shared.messages import MasterState, SlaveState
 from teleop_lab.shared.scenario import load
 from teleop_lab.shared.transport.keys import Keys
+from teleop_lab.shared.transport.lockstep import SeqStream
+from tests.harness import forkserver, lockstep, procs
 
 K = Keys("teleop")
 DELAY = 0.25
@@ -246,3 +249,149 @@ def check_unreachable(p: Probe, open_: list[tuple[str, int]], closed: list[tuple
         assert result[target] != "open", f"{target} is reachable from the other site"
 
 
+
+
+# ---------------------------------------------------------------------------------------------
+# The lockstep matrix across the sites: many runs, each under its own key prefix, through the
+# deployment's routers and a proxy started beside the deployment's own.
+
+# A Zenoh client that prints every sample of the key expression argv[2] (on the router argv[1], retried
+# for a minute while it does not listen) as one JSON line [key, base64 payload], after a first line
+# "ready" once it has subscribed, until its stdin closes.
+BUS = r"""
+import base64, json, sys, threading, time, zenoh
+c = zenoh.Config()
+for k, v in (("mode", '"client"'), ("connect/endpoints", json.dumps([sys.argv[1]])),
+             ("scouting/multicast/enabled", "false"), ("scouting/gossip/enabled", "false")):
+    c.insert_json5(k, v)
+lines, lock = [], threading.Lock()
+def out(x):  # never blocks Zenoh's thread on the pipe: a writer sends what came, every 20 ms
+    line = json.dumps([str(x.key_expr), base64.b64encode(x.payload.to_bytes()).decode()]) + "\n"
+    with lock:
+        lines.append(line)
+def writer():
+    while True:
+        time.sleep(0.02)
+        with lock:
+            batch = "".join(lines)
+            lines.clear()
+        if batch:
+            sys.stdout.write(batch)
+            sys.stdout.flush()
+threading.Thread(target=writer, daemon=True).start()
+for attempt in range(120):  # a client's open fails while its router is not listening yet
+    try:
+        s = zenoh.open(c)
+        break
+    except zenoh.ZError:
+        time.sleep(0.5)
+with s:
+    sub = s.declare_subscriber(sys.argv[2], out)
+    with lock:
+        lines.append('"ready"\n')
+    sys.stdin.read()
+    sub.undeclare()
+    time.sleep(0.1)  # the writer's last batch
+"""
+
+
+class Bus:
+    """:data:`BUS` run where ``argv_prefix`` runs Python (a site's container); its samples fed to
+    the streams subscribed by key."""
+
+    def __init__(self, argv_prefix: list[str], endpoint: str, key_expr: str, timeout: float = 120.0) -> None:
+        self.proc = subprocess.Popen([*argv_prefix, "-c", BUS, endpoint, key_expr], stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.streams: dict[str, SeqStream] = {}
+        self.ready = threading.Event()
+        self.reader = threading.Thread(target=self._read, daemon=True, name=f"bus {key_expr}")
+        self.reader.start()
+        assert self.ready.wait(timeout), f"the bus on {endpoint} did not subscribe (exit status {self.proc.poll()})"
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            got = json.loads(line)
+            if got == "ready":
+                self.ready.set()
+                continue
+            stream = self.streams.get(got[0])
+            if stream is not None:
+                stream.add(base64.b64decode(got[1]))
+
+    def subscribe(self, key: str, stream: SeqStream) -> Callable[[], None]:
+        self.streams[key] = stream
+        return lambda: self.streams.pop(key, None)
+
+    def close(self) -> str:
+        """Stop it; its error output (empty when all went well)."""
+        assert self.proc.stderr is not None
+        procs.end_by_stdin(self.proc)
+        self.reader.join(30)
+        return self.proc.stderr.read()
+
+
+class SiteServers:
+    """A lockstep run's services started in the sites' own places, as forks of a fork server there
+    (tests/harness/forkserver.py), each with its site's transport flags; the sites' messages heard
+    through a :class:`Bus` at each site. Meets :class:`tests.harness.lockstep.Sites`.
+
+    Args:
+        servers: For ``netem``, ``master`` and ``slave``: the fork server where it runs.
+        flags: For each of them, its Zenoh flags there (mode, endpoints, ``--cfg``).
+        buses: Key suffix (``master/state``, ``slave/state``) -> the bus that hears it.
+        log_dir: Where the logs go, in the servers' file systems.
+    """
+
+    def __init__(self, servers: dict[str, forkserver.Server], flags: dict[str, list[str]], buses: dict[str, Bus],
+                 log_dir: str) -> None:
+        self.servers, self.flags, self.buses, self.log_dir = servers, flags, buses, log_dir
+
+    def start(self, prefix: str, name: str, args: list[str]) -> forkserver.Forked:
+        return self.servers[name].start(f"{self.log_dir}/{prefix}/{name}.log", name, *self.flags[name],
+                                        "--prefix", prefix, *args)
+
+    def subscribe(self, key: str, stream: SeqStream) -> Callable[[], None]:
+        return self.buses[key.split("/", 1)[1]].subscribe(key, stream)
+
+
+def check_matrix_across_sites(python: dict[str, list[str]], master_ep: str, slave_ep: str, log_dir: str,
+                              tail: Callable[[str, str], str], flags: list[str]) -> None:
+    """The lockstep matrix (:func:`tests.harness.lockstep.matrix_cases`) across the sites: each
+    run's proxy, master and slave forked by a fork server where ``python[name]`` runs Python (the
+    proxy a peer of both routers, each site a client of its own), heard by a :class:`Bus` at each
+    site; every run equal to the in-process loop's (:func:`tests.harness.lockstep.check_equal`).
+
+    Args:
+        python: For ``netem``, ``master`` and ``slave``: the command that runs Python there.
+        master_ep, slave_ep: The sites' routers.
+        log_dir: Where the services' logs go, there.
+        tail: ``(prefix, name)`` -> the end of that service's log, shown for a run that failed.
+        flags: Zenoh flags every service gets (``--cfg ...``).
+    """
+    site_flags = {"netem": ["-m", "peer", "-e", master_ep, "-e", slave_ep, *flags],
+                  "master": ["-m", "client", "-e", master_ep, *flags],
+                  "slave": ["-m", "client", "-e", slave_ep, *flags]}
+    cases = lockstep.matrix_cases()
+    t0 = time.monotonic()
+    servers = {name: forkserver.Server(argv) for name, argv in python.items()}
+    buses: dict[str, Bus] = {}
+    try:
+        # The buses are the routers' first clients: they retry until their router listens.
+        buses["master/state"] = Bus(python["master"], master_ep, "*/master/state")
+        buses["slave/state"] = Bus(python["slave"], slave_ep, "*/slave/state")
+        runs = lockstep.run_cases(SiteServers(servers, site_flags, buses, log_dir), cases)
+    finally:
+        errors = {key: bus.close() for key, bus in buses.items()}
+        for server in servers.values():
+            server.close()
+    print(f"{len(runs)} lockstep runs across the sites in {time.monotonic() - t0:.0f} s")
+    assert not any(errors.values()), errors
+    failed = {}
+    for case, run in runs.items():
+        try:
+            lockstep.check_equal(run)
+        except AssertionError as exc:
+            failed[case.id] = f"{exc}\n" + "\n".join(f"{n}: {tail(run.prefix, n)}" for n in python)
+    assert len(runs) == len(cases), f"{len(runs)} of {len(cases)} runs"
+    assert not failed, "\n".join(f"{k}: {v}" for k, v in failed.items())
