@@ -46,9 +46,9 @@ DURATION = 0.4  # s: past the start-up hold and a 50 ms delay; every law has act
 JITTER_LOSS = (("channel.jitter", 0.02), ("channel.loss", 0.05))
 
 
-def matrix_cases() -> list[Case]:
-    """Every built-in scenario with every law, without and with jitter and loss; split, ramped
-    and sine delays."""
+def matrix_cases(kinds: tuple[str, ...] = ("constant", "jitter_loss")) -> list[Case]:
+    """Every built-in scenario with every law on each channel of ``kinds`` (a constant delay; the
+    same with 20 ms jitter and 5 % loss); then split, ramped and sine delays."""
     out = []
     for name in builtin_names():
         # The scenario's delay, capped so that the short run sees the slave follow; paper-1dof keeps
@@ -56,7 +56,8 @@ def matrix_cases() -> list[Case]:
         delay = min(load(name).channel.delay, 0.05)
         base = (("duration", DURATION), ("channel.delay", delay))
         for c in CONTROLLERS:
-            out += [Case(name, c, base), Case(name, c, base + JITTER_LOSS)]
+            out += [Case(name, c, base)] * ("constant" in kinds) + [Case(name, c, base + JITTER_LOSS)] * (
+                "jitter_loss" in kinds)
     # The paper's T1 != T2: each direction its own delay, also with jitter and loss.
     split = (("duration", DURATION), ("channel.delay_forward", 0.05), ("channel.delay_back", 0.02))
     # A delay that changes in time: a ramp that rises and falls (a falling delay queues messages),
@@ -68,7 +69,6 @@ def matrix_cases() -> list[Case]:
             ("channel.profile.frequency_hz", 5.0))
     return out + [Case("paper-2dof-random", "ismc", split), Case("paper-2dof-random", "ismc", split + JITTER_LOSS),
                   Case("paper-2dof-random", "ismc", ramps), Case("paper-2dof-random", "wave", sine + JITTER_LOSS)]
-
 
 
 def netem_args(sc: Scenario) -> list[str]:
