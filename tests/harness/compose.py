@@ -11,16 +11,15 @@ import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
-from pathlib import Path
 
 import pytest
 
 from tests.harness.docker import BUILD, compose_command, docker_engine
 from tests.harness.docker import run as _run
 from tests.harness.net import free_port
+from tests.harness.procs import ROOT
 from tests.harness.sites import DELAY, Runner, start_probe
 
-ROOT = Path(__file__).resolve().parents[2]
 # The channel of the compose run: jittered and lossy, drawn by the proxy from the scenario's seed
 # (its --scenario), so that the run is still the in-process experiment's, bit for bit. The network
 # namespaces' run (tests/test_netns.py) keeps a constant delay: the two cover both.

@@ -56,8 +56,10 @@ def matrix_cases(kinds: tuple[str, ...] = ("constant", "jitter_loss")) -> list[C
         delay = min(load(name).channel.delay, 0.05)
         base = (("duration", DURATION), ("channel.delay", delay))
         for c in CONTROLLERS:
-            out += [Case(name, c, base)] * ("constant" in kinds) + [Case(name, c, base + JITTER_LOSS)] * (
-                "jitter_loss" in kinds)
+            if "constant" in kinds:
+                out.append(Case(name, c, base))
+            if "jitter_loss" in kinds:
+                out.append(Case(name, c, base + JITTER_LOSS))
     # The paper's T1 != T2: each direction its own delay, also with jitter and loss.
     split = (("duration", DURATION), ("channel.delay_forward", 0.05), ("channel.delay_back", 0.02))
     # A delay that changes in time: a ramp that rises and falls (a falling delay queues messages),
@@ -119,9 +121,7 @@ class HostSites:
         self.session, self.endpoint, self.log_dir = session, endpoint, log_dir
 
     def start(self, prefix: str, name: str, args: list[str]) -> procs.Process:
-        log = self.log_dir / prefix
-        log.mkdir(parents=True, exist_ok=True)
-        return forkserver.start(log, name, "-e", self.endpoint, "--prefix", prefix, *args)
+        return forkserver.start(self.log_dir / prefix, name, "-e", self.endpoint, "--prefix", prefix, *args)
 
     def subscribe(self, key: str, stream: SeqStream) -> Callable[[], None]:
         return self.session.declare_subscriber(key, stream).undeclare
@@ -191,11 +191,11 @@ def _start(sites: Sites, case: Case, prefix: str) -> Run:
     return run
 
 
-def check_equal(run: Run, logs: str = "") -> None:
+def check_equal(run: Run) -> None:
     """The run's master and slave messages are the in-process loop's, byte for byte, every step,
-    and its three services exited 0 when stopped (``logs``: what to show if not)."""
-    assert not run.error, run.error + logs
-    assert run.codes == [0, 0, 0], f"exit statuses of netem, slave, master: {run.codes}" + logs
+    and its three services exited 0 when stopped."""
+    assert not run.error, run.error
+    assert run.codes == [0, 0, 0], f"exit statuses of netem, slave, master: {run.codes}"
     want_m, want_s = in_process(run.case)
     assert not run.master.conflicts and not run.slave.conflicts, "a repeated step was answered differently"
     got_m, got_s = run.master.messages(), run.slave.messages()

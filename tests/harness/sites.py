@@ -249,8 +249,6 @@ def check_unreachable(p: Probe, open_: list[tuple[str, int]], closed: list[tuple
         assert result[target] != "open", f"{target} is reachable from the other site"
 
 
-
-
 # ---------------------------------------------------------------------------------------------
 # The lockstep matrix across the sites: many runs, each under its own key prefix, through the
 # deployment's routers and a proxy started beside the deployment's own.
@@ -285,6 +283,8 @@ for attempt in range(120):  # a client's open fails while its router is not list
         break
     except zenoh.ZError:
         time.sleep(0.5)
+else:
+    sys.exit(f"no router answered on {sys.argv[1]} for a minute")
 with s:
     sub = s.declare_subscriber(sys.argv[2], out)
     with lock:
@@ -306,7 +306,9 @@ class Bus:
         self.ready = threading.Event()
         self.reader = threading.Thread(target=self._read, daemon=True, name=f"bus {key_expr}")
         self.reader.start()
-        assert self.ready.wait(timeout), f"the bus on {endpoint} did not subscribe (exit status {self.proc.poll()})"
+        if not self.ready.wait(timeout):
+            err = self.proc.stderr.read() if self.proc.poll() is not None and self.proc.stderr else ""
+            raise AssertionError(f"the bus on {endpoint} did not subscribe (exit status {self.proc.poll()}) {err}")
 
     def _read(self) -> None:
         assert self.proc.stdout is not None
