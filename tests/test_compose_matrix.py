@@ -3,11 +3,11 @@ itself; tests/test_netns.py runs the matrix over network namespaces).
 
 Each run's master in the master site's container, its slave in the slave's and its proxy in netem's
 (the only container on both site networks), through the stack's two routers, each run under its own
-key prefix beside the stack's own run: every built-in scenario with every law, with 20 ms jitter and
-5 % loss drawn by the proxy from the scenario's seed, and the split, ramped and sine delays (the
-constant delay of each scenario and law runs over the namespaces; both in one host's matrix,
-tests/test_lockstep.py). A file of its own, so that a second pytest worker can take it while the
-first runs the other compose tests.
+key prefix beside the stack's own run: the matrix of tests/test_lockstep.py, every built-in scenario
+with every law at a constant delay and with 20 ms jitter and 5 % loss drawn by the proxy from the
+scenario's seed, and the split, ramped and sine delays (88 runs; the same over the namespaces,
+tests/test_netns.py). A file of its own, so that a second pytest worker can take it while the first
+runs the other compose tests.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ def test_compose_lockstep_matrix_equals_in_process() -> None:
         check_matrix_across_sites(
             python, "tcp/router_m:7447", "tcp/router_s:7447", "/tmp/lockstep",
             lambda prefix, name: tail(st, name, f"/tmp/lockstep/{prefix}/{name}.log"),
-            ["--cfg", "scouting/gossip/enabled:false"], kinds=("jitter_loss",))
+            ["--cfg", "scouting/gossip/enabled:false"])
 
 
 def tail(st: Stack, service: str, path: str) -> str:

@@ -31,7 +31,7 @@ def test_the_matrix_covers_every_scenario_and_controller() -> None:
     assert {c.load().channel.profile.kind for c in CASES} == {"constant", "ramps", "sine"}
 
 
-# The first case's set-up runs the whole matrix (38-42 s here, idle): on a host several times slower,
+# The first case's set-up runs the whole matrix (23-24 s here, idle): on a host several times slower,
 # or one shared with other work, the 15-min bound per test (pyproject.toml) would be short. A run
 # itself is given up only when it makes no progress for two minutes (tests/harness/lockstep.py).
 @pytest.mark.timeout(2400)

@@ -10,7 +10,7 @@ hosts, on the lockstep clock (``TELEOP_CLOCK=lockstep``), and the checks are tho
 ``tests/test_compose.py`` (``tests/harness/sites.py``): the layout, every step once and equal to the
 in-process experiment's, the delay exact in steps, changed at run time, netem stopped -> nothing
 crosses and nothing steps, restarted -> the run goes on.
-The lockstep matrix of tests/test_lockstep.py at a constant delay runs across the three hosts too,
+The lockstep matrix of tests/test_lockstep.py (88 runs) runs across the three hosts too,
 each run's services forked on their hosts (tests/harness/forkserver.py), byte for byte the
 in-process loop's messages.
 
@@ -218,9 +218,9 @@ def test_three_hosts_through_netem(hosts: Hosts) -> None:
 
 
 def test_three_hosts_lockstep_matrix_equals_in_process(hosts: Hosts) -> None:
-    """The lockstep matrix (tests/test_lockstep.py's) at a constant delay, every built-in scenario
-    with every law, and the split, ramped and sine delays (the jittered, lossy channel of each runs
-    in compose, tests/test_compose_matrix.py), each run under its own prefix across the three
+    """The lockstep matrix (tests/test_lockstep.py's): every built-in scenario with every law at a
+    constant delay and with jitter and loss, and the split, ramped and sine delays (the same in
+    compose, tests/test_compose_matrix.py), each run under its own prefix across the three
     hosts: its master on the master host, its slave on the slave host, its proxy on the proxy host,
     each a fork of a fork server on that host, heard by a client at each site. Byte for byte the
     in-process loop's messages, every step, and each service exits 0 when stopped."""
@@ -232,8 +232,7 @@ def test_three_hosts_lockstep_matrix_equals_in_process(hosts: Hosts) -> None:
     logs = h.logs / "matrix"
     check_matrix_across_sites(
         python, M_EP, S_EP, str(logs),
-        lambda prefix, name: (logs / prefix / f"{name}.log").read_text(errors="replace")[-800:], NO_GOSSIP,
-        kinds=("constant",))
+        lambda prefix, name: (logs / prefix / f"{name}.log").read_text(errors="replace")[-800:], NO_GOSSIP)
 
 
 def zenoh_file(path: Path, tls: dict[str, object]) -> Path:

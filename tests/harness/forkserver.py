@@ -3,7 +3,7 @@
 A service's start costs about 0.8 s of CPU here before it does anything: Python imports numpy,
 numba, Pinocchio and Zenoh's bindings, and numba loads the compiled site steps from its cache. The
 lockstep matrices (tests/test_lockstep.py, and in the compose stack tests/test_compose.py) start
-three services per run, 74 runs, on two cores, and those starts were most of their CPU. Here they
+three services per run, 88 runs, on two cores, and those starts were most of their CPU. Here they
 happen once, in a fork server (this file run as a program, :func:`serve`) that imports the services
 and runs :func:`shared.loop.warm_up`, so that every compiled function is loaded; each service is
 then a fork of it. The server runs on this host (:func:`start`) or in a container
@@ -185,33 +185,46 @@ def serve() -> tuple[str, list[str], dict[str, str] | None] | None:
     signal.set_wakeup_fd(wake_w)
     signal.signal(signal.SIGCHLD, lambda *_: None)  # a handler, so that SIGCHLD writes to the wake-up pipe
     sel = selectors.DefaultSelector()
-    sel.register(sys.stdin, selectors.EVENT_READ)
+    sel.register(0, selectors.EVENT_READ)
     sel.register(wake_r, selectors.EVENT_READ)
+    # Requests are read from the descriptor, not through sys.stdin: a buffered readline takes every
+    # line that has come and returns one, and the others would wait unseen until more input came
+    # (a signal and the next start, written together, left the start unanswered).
+    pending = b""
     while True:
         for key, _ in sel.select():
-            if key.fileobj is sys.stdin:
-                line = sys.stdin.readline()
-                if not line:
+            if key.fileobj == 0:
+                chunk = os.read(0, 65536)
+                if not chunk:
                     return None
-                req = json.loads(line)
-                if "signal" in req:
-                    try:
-                        os.killpg(req["signal"], req["sig"])
-                    except ProcessLookupError:
-                        pass
-                    continue
-                pid = os.fork()
-                if pid == 0:
-                    sel.close()
-                    signal.set_wakeup_fd(-1)
-                    signal.signal(signal.SIGCHLD, signal.SIG_DFL)
-                    os.close(wake_r)
-                    os.close(wake_w)
-                    return req["log"], req["argv"], req["env"]
-                _answer({"pid": pid})
+                *lines, pending = (pending + chunk).split(b"\n")
+                for line in lines:
+                    got = _handle(json.loads(line))
+                    if got is not None:  # in the child
+                        sel.close()
+                        signal.set_wakeup_fd(-1)
+                        signal.signal(signal.SIGCHLD, signal.SIG_DFL)
+                        os.close(wake_r)
+                        os.close(wake_w)
+                        return got
             else:
                 os.read(wake_r, 512)
         _reap()
+
+
+def _handle(req: dict) -> tuple[str, list[str], dict[str, str] | None] | None:
+    """One request: a signal sent, or a child forked; returns the request in the child only."""
+    if "signal" in req:
+        try:
+            os.killpg(req["signal"], req["sig"])
+        except ProcessLookupError:
+            pass
+        return None
+    pid = os.fork()
+    if pid == 0:
+        return req["log"], req["argv"], req["env"]
+    _answer({"pid": pid})
+    return None
 
 
 def _reap() -> None:

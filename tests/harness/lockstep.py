@@ -1,7 +1,7 @@
 """Lockstep runs of the separate services (netem, master, slave) through a real router.
 
-Several cases run at once, each under its own key prefix on one router, so the two cores stay
-busy while the next processes import. Every case's master and slave messages are kept as the
+Several cases run at once, each under its own key prefix, so that one run steps while another waits
+on a hop or its services close their sessions. Every case's master and slave messages are kept as the
 bytes that crossed Zenoh, to be compared with the in-process loop's.
 """
 
@@ -46,9 +46,9 @@ DURATION = 0.4  # s: past the start-up hold and a 50 ms delay; every law has act
 JITTER_LOSS = (("channel.jitter", 0.02), ("channel.loss", 0.05))
 
 
-def matrix_cases(kinds: tuple[str, ...] = ("constant", "jitter_loss")) -> list[Case]:
-    """Every built-in scenario with every law on each channel of ``kinds`` (a constant delay; the
-    same with 20 ms jitter and 5 % loss); then split, ramped and sine delays."""
+def matrix_cases() -> list[Case]:
+    """Every built-in scenario with every law at a constant delay, and the same with 20 ms jitter
+    and 5 % loss; then split, ramped and sine delays."""
     out = []
     for name in builtin_names():
         # The scenario's delay, capped so that the short run sees the slave follow; paper-1dof keeps
@@ -56,10 +56,7 @@ def matrix_cases(kinds: tuple[str, ...] = ("constant", "jitter_loss")) -> list[C
         delay = min(load(name).channel.delay, 0.05)
         base = (("duration", DURATION), ("channel.delay", delay))
         for c in CONTROLLERS:
-            if "constant" in kinds:
-                out.append(Case(name, c, base))
-            if "jitter_loss" in kinds:
-                out.append(Case(name, c, base + JITTER_LOSS))
+            out += [Case(name, c, base), Case(name, c, base + JITTER_LOSS)]
     # The paper's T1 != T2: each direction its own delay, also with jitter and loss.
     split = (("duration", DURATION), ("channel.delay_forward", 0.05), ("channel.delay_back", 0.02))
     # A delay that changes in time: a ramp that rises and falls (a falling delay queues messages),
@@ -140,6 +137,7 @@ class Run:
     codes: list[int] = field(default_factory=list)  # the exit statuses of netem, slave and master
     started: float = field(default_factory=time.monotonic)
     progress: tuple[int, float] = (0, 0.0)  # (messages seen, when that count was first seen)
+    stop_by: float = 0.0  # when its services, sent SIGTERM, are killed if still running
 
     def done(self) -> bool:
         return len(self.master) >= self.steps and len(self.slave) >= self.steps
@@ -152,20 +150,23 @@ class Run:
         return now - self.progress[1] > stall_s
 
 
-def run_cases(sites: Sites, cases: list[Case], *, parallel: int = 3, stall_s: float = 120.0) -> dict[Case, Run]:
+def run_cases(sites: Sites, cases: list[Case], *, parallel: int = 3, stall_s: float = 120.0,
+              stop_s: float = 10.0) -> dict[Case, Run]:
     """Run every case in lockstep (``parallel`` at a time) and return what each published.
 
     A run is given up (its ``error`` says how far it got) only when one of its processes exits or
     no message of it came for ``stall_s`` of wall time: a slow host makes the matrix slower, never
-    red (the services' start-up is counted in that span).
+    red (the services' start-up is counted in that span). A finished run's services are sent
+    SIGTERM and the next run starts at once; each gets ``stop_s`` to exit before SIGKILL (a stop
+    takes ~0.2 s, mostly closing the session: waited for in turn, that was half the matrix's time).
     """
-    pending, running, finished = list(cases), [], {}
+    pending, running, stopping, finished = list(cases), [], [], {}
     i = 0
-    while pending or running:
+    while pending or running or stopping:
         while pending and len(running) < parallel:
             running.append(_start(sites, pending.pop(0), f"ls{i}"))
             i += 1
-        time.sleep(0.05)
+        time.sleep(0.02)
         now = time.monotonic()
         for run in list(running):
             dead = [p for p in run.procs if p.poll() is not None]
@@ -173,10 +174,19 @@ def run_cases(sites: Sites, cases: list[Case], *, parallel: int = 3, stall_s: fl
                 if not run.done():
                     why = f"exited: {[p.args[3] for p in dead]}" if dead else f"no message for {stall_s:g} s"
                     run.error = f"{len(run.master)}/{run.steps} master and {len(run.slave)} slave messages; {why}"
-                run.codes = procs.stop_all(run.procs)
+                procs.terminate_all(run.procs)
+                run.stop_by = now + stop_s
+                running.remove(run)
+                stopping.append(run)
+        for run in list(stopping):
+            if now > run.stop_by or all(p.poll() is not None for p in run.procs):
+                for p in run.procs:
+                    if p.poll() is None:
+                        procs.kill(p)
+                run.codes = [p.wait() for p in run.procs]
                 for undeclare in run.unsubscribe:
                     undeclare()
-                running.remove(run)
+                stopping.remove(run)
                 finished[run.case] = run
     return finished
 

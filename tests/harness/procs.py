@@ -68,9 +68,7 @@ def stop_all(procs: list[Process], timeout: float = 10.0) -> list[int]:
 
     At once: each takes a fraction of a second to close its session, and one after the other they add up.
     """
-    for proc in procs:
-        if proc.poll() is None:
-            signal_group(proc, signal.SIGTERM)
+    terminate_all(procs)
     deadline = time.monotonic() + timeout
     for proc in procs:
         try:
@@ -78,6 +76,13 @@ def stop_all(procs: list[Process], timeout: float = 10.0) -> list[int]:
         except subprocess.TimeoutExpired:
             kill(proc)
     return [proc.returncode for proc in procs]
+
+
+def terminate_all(procs: list[Process]) -> None:
+    """SIGTERM to every one still running, without waiting for any."""
+    for proc in procs:
+        if proc.poll() is None:
+            signal_group(proc, signal.SIGTERM)
 
 
 def end_by_stdin(proc: subprocess.Popen, timeout: float = 30.0) -> int:

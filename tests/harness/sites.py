@@ -358,7 +358,7 @@ class SiteServers:
 
 
 def check_matrix_across_sites(python: dict[str, list[str]], master_ep: str, slave_ep: str, log_dir: str,
-                              tail: Callable[[str, str], str], flags: list[str], kinds: tuple[str, ...]) -> None:
+                              tail: Callable[[str, str], str], flags: list[str]) -> None:
     """The lockstep matrix (:func:`tests.harness.lockstep.matrix_cases`) across the sites: each
     run's proxy, master and slave forked by a fork server where ``python[name]`` runs Python (the
     proxy a peer of both routers, each site a client of its own), heard by a :class:`Bus` at each
@@ -370,12 +370,11 @@ def check_matrix_across_sites(python: dict[str, list[str]], master_ep: str, slav
         log_dir: Where the services' logs go, there.
         tail: ``(prefix, name)`` -> the end of that service's log, shown for a run that failed.
         flags: Zenoh flags every service gets (``--cfg ...``).
-        kinds: The channels of :func:`tests.harness.lockstep.matrix_cases` to run.
     """
     site_flags = {"netem": ["-m", "peer", "-e", master_ep, "-e", slave_ep, *flags],
                   "master": ["-m", "client", "-e", master_ep, *flags],
                   "slave": ["-m", "client", "-e", slave_ep, *flags]}
-    cases = lockstep.matrix_cases(kinds)
+    cases = lockstep.matrix_cases()
     t0 = time.monotonic()
     servers = {name: forkserver.Server(argv) for name, argv in python.items()}
     buses: dict[str, Bus] = {}
