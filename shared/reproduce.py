@@ -472,7 +472,7 @@ def draw_feedforward(runs: dict[tuple[str, str], Result], out: Path,
     fig, axes = plt.subplots(len(CASES), 1, figsize=(10.5, 2.1 * len(CASES) + 0.7), squeeze=False)
     drawn = {}
     for ax, case in zip(axes[:, 0], CASES, strict=True):
-        key = case.key
+        key, positive = case.key, False
         for ff, color in (("exact", "tab:red"), ("paper", "tab:gray")):
             r = runs[(key, ff)]
             if r.error:
@@ -484,7 +484,11 @@ def draw_feedforward(runs: dict[tuple[str, str], Result], out: Path,
             step = max(1, len(e) // MAX_POINTS)
             ax.plot(s["t"][::step], e[::step], color=color, lw=0.9, label=f"eq. 9 {ff}")
             drawn[f"{key}/{ff}"] = {"points": int(len(e)), "max": float(np.max(e))}
-        ax.set_yscale("log")
+            positive = positive or bool(np.max(e) > 0)
+        if positive:
+            ax.set_yscale("log")
+        else:  # a run no longer than T: the delayed reference has not started, a log axis shows nothing
+            ax.text(0.02, 0.5, "the error is 0 at every sample", transform=ax.transAxes, fontsize=7)
         ax.set_ylabel("$|q_s - q_m(t-T)|$ (rad)", fontsize=8)
         ax.set_title(case.label, fontsize=8, loc="left")
         ax.set_xlabel("time (s)", fontsize=8)  # the cases differ in length: each panel has its own time axis

@@ -310,6 +310,9 @@ def short_runs() -> dict[tuple[str, str], Result]:
     return runs
 
 
+# A panel whose run is no longer than T has no positive error to put on a log axis: said on the
+# panel, not warned about by matplotlib.
+@pytest.mark.filterwarnings("error::UserWarning")
 def test_reproduce_figures(short_runs: dict[tuple[str, str], Result], tmp_path: Path) -> None:
     keep: dict[str, Figure] = {}
     entries = reproduce.draw_paper_figures(short_runs, tmp_path, keep=keep)

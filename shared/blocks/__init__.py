@@ -2,7 +2,7 @@
 
 Their compiled functions never call BLAS (:mod:`shared.blocks.smallmat` has the small products),
 but numba probes for SciPy's BLAS when it loads its array functions (``numba.np.arraymath``, on a
-process's first compiled call) by importing ``scipy.linalg``: 0.12-0.17 s of CPU at every site
+process's first compiled call) by importing ``scipy.linalg``: 0.1-0.2 s of CPU at every site
 service's start here, and SciPy is installed wherever the web's URDF loader is (yourdfpy needs
 ``trimesh[easy]``). So that module is loaded here with ``scipy.linalg`` hidden: numba then takes
 BLAS as absent for the few array functions it only defines with it (``np.cov`` and the like), and
