@@ -19,13 +19,20 @@ aims of the cost-per-tick issue. The **delay error** is the age on arrival (here
 stamp) minus ``T`` minus the median one-way latency at ``T = 0`` of the same run: what the delay
 adds beyond the path.
 
-Run ``python bench/services_cpu.py`` (about 4 minutes); it prints a markdown report and writes
-``docs/benchmarks.md``. Nothing here is a test: the numbers move with the host, whose load the
-report gives at the start and the end.
+The three runs are repeated in turns (``--rounds``, 3 by default), each service's ratio taken to the
+floor of its own round: the same code measured twice here moved netem's ratio from 2.3× to 3.0×
+and the slave's from 2.1× to 2.3×, more than the margins to the aims. So an aim is **met** only
+when every round meets it, **not met** when none does, and **not resolved** when the rounds fall
+on both sides; the detailed tables are the first round's.
+
+Run ``python bench/services_cpu.py [--rounds 3]`` (about 2 minutes a round); it prints a markdown
+report and writes ``docs/benchmarks.md``. Nothing here is a test: the numbers move with the host,
+whose load the report gives at the start and the end.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import socket
@@ -255,6 +262,53 @@ def verdict(value: float, aim: float, unit: str = "") -> str:
     return f"≤ {aim:g}{unit}: " + ("met" if value <= aim else f"**not met** (× {value / aim:.1f})")
 
 
+AIMS_CPU = {"master": 2.0, "slave": 2.0, "netem": 2.5, "demo (supervisor)": 0.3}
+
+
+def measures(fl: dict, run: dict, headless: bool) -> dict[str, tuple[float, float]]:
+    """Every figure of ``run`` that an aim bounds, against the floor ``fl`` of its round: name -> (value, aim)."""
+    site_cpu = (fl["cpu"]["site a"] + fl["cpu"]["site b"]) / 2
+    ref = {"master": site_cpu, "slave": site_cpu, "netem": fl["cpu"]["forwarder"], "demo (supervisor)": site_cpu}
+    out = {f"{n} CPU ÷ floor": (run["cpu"][n] / ref[n], aim) for n, aim in AIMS_CPU.items() if n in run["cpu"]}
+    if headless:
+        out["whole demo (cores)"] = (sum(run["cpu"].values()), 0.6)
+    for n, lp in run["loops"].items():
+        if lp.get("windows"):
+            out[f"{n} overruns (%)"] = (lp["overrun_rate"] * 100, 0.5)
+            out[f"{n} period p99 (ms)"] = (lp["p99_ms"], 1.5)
+    out["latency p50 ÷ forwarder's"] = (pct(run["latency_ms"], 50) / pct(fl["latency_ms"], 50), 1.3)
+    for T, e in run["delay_error_ms"].items():
+        out[f"delay error p99 at T = {T:g} s (ms)"] = (abs(pct(e, 99)), 0.5)
+    return out
+
+
+def judged(values: list[float], aim: float) -> str:
+    """Met if every round is within ``aim``, not met if none is, else not resolved."""
+    if any(v != v for v in values):
+        return "not measured"
+    if max(values) <= aim:
+        return f"≤ {aim:g}: met in every round"
+    if min(values) > aim:
+        return f"≤ {aim:g}: **not met** in any round (median × {float(np.median(values)) / aim:.2f})"
+    return f"≤ {aim:g}: not resolved (the rounds lie on both sides)"
+
+
+def summary(rounds: list[tuple[dict, dict[str, dict]]]) -> list[str]:
+    """The table of every aim across the rounds (each against its own round's floor)."""
+    rows = [f"## Every aim across {len(rounds)} rounds in turns", "",
+            "Each round ran the floor, then the headless demo, then the demo with the web UI; each figure is "
+            "held against its own round's floor.", ""]
+    for title in rounds[0][1]:
+        per = [measures(fl, runs[title], "headless" in title) for fl, runs in rounds]
+        rows += [f"### {title}", "", "| figure | rounds | median | aim |", "|---|---|---|---|"]
+        for name, (_, aim) in per[0].items():
+            values = [m[name][0] for m in per if name in m]
+            rows.append(f"| {name} | {', '.join(f'{v:.3g}' for v in values)} | {float(np.median(values)):.3g} | "
+                        f"{judged(values, aim)} |")
+        rows.append("")
+    return rows
+
+
 def report(fl: dict, runs: dict[str, dict], load0: float, load1: float, took: float) -> str:
     site_cpu = (fl["cpu"]["site a"] + fl["cpu"]["site b"]) / 2
     fl_over = sum(lp["overruns"] for lp in fl["loops"].values()) / sum(lp["ticks"] for lp in fl["loops"].values())
@@ -275,7 +329,7 @@ def report(fl: dict, runs: dict[str, dict], load0: float, load1: float, took: fl
     lat = fl["latency_ms"]
     rows += ["", f"One-way latency site a → router → forwarder → router → here: p50 {fl_lat:.3f} ms, p99 "
              f"{pct(lat, 99):.3f} ms (n = {lat.size}).", ""]
-    aims = {"master": 2.0, "slave": 2.0, "netem": 2.5, "demo (supervisor)": 0.3}
+    aims = AIMS_CPU
     for title, run in runs.items():
         ref = {"master": site_cpu, "slave": site_cpu, "netem": fl["cpu"]["forwarder"], "router": fl["cpu"]["router"],
                "demo (supervisor)": site_cpu}
@@ -319,10 +373,24 @@ def report(fl: dict, runs: dict[str, dict], load0: float, load1: float, took: fl
 
 
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--rounds", type=int, default=3, help="floor and both demos, this many times in turns")
+    args = ap.parse_args()
+    if args.rounds < 1:
+        ap.error(f"--rounds {args.rounds}: must be at least 1")
     load0, t0 = os.getloadavg()[0], time.monotonic()
-    fl = floor()
-    runs = {"`teleop demo --headless`": demo("--headless"), "`teleop demo` with the web UI (no browser)": demo()}
+    rounds = []
+    for i in range(args.rounds):
+        print(f"round {i + 1} of {args.rounds}: the floor, the headless demo, the demo with the web UI",
+              file=sys.stderr)
+        rounds.append((floor(), {"`teleop demo --headless`": demo("--headless"),
+                                 "`teleop demo` with the web UI (no browser)": demo()}))
+    fl, runs = rounds[0]
     text = report(fl, runs, load0, os.getloadavg()[0], time.monotonic() - t0)
+    first, rest = text.split("\n## The floor", 1)
+    text = "\n".join([first.rstrip(), "", *summary(rounds),
+                      "The tables below are the first round's, each aim judged on that round alone.", "",
+                      "## The floor" + rest])
     print(text)
     out = ROOT / "docs" / "benchmarks.md"
     out.write_text(text.rstrip() + "\n" + kept_sections(out.read_text() if out.exists() else "", text))
