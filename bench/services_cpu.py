@@ -262,23 +262,32 @@ def verdict(value: float, aim: float, unit: str = "") -> str:
     return f"≤ {aim:g}{unit}: " + ("met" if value <= aim else f"**not met** (× {value / aim:.1f})")
 
 
+# The aims of the cost-per-tick issue: CPU as a ratio to the floor process each is held against,
+# the whole headless demo in cores, the loops, the latency ratio to the forwarder's, the delay error.
 AIMS_CPU = {"master": 2.0, "slave": 2.0, "netem": 2.5, "demo (supervisor)": 0.3}
+AIM_DEMO_CORES, AIM_OVERRUNS_PCT, AIM_P99_MS, AIM_LATENCY, AIM_DELAY_ERROR_MS = 0.6, 0.5, 1.5, 1.3, 0.5
+
+
+def floor_cpu(fl: dict) -> dict[str, float]:
+    """Per demo process, the CPU of the floor's process it is held against (a site: the two minimal sites' mean)."""
+    site = (fl["cpu"]["site a"] + fl["cpu"]["site b"]) / 2
+    return {"master": site, "slave": site, "demo (supervisor)": site, "netem": fl["cpu"]["forwarder"],
+            "router": fl["cpu"]["router"]}
 
 
 def measures(fl: dict, run: dict, headless: bool) -> dict[str, tuple[float, float]]:
     """Every figure of ``run`` that an aim bounds, against the floor ``fl`` of its round: name -> (value, aim)."""
-    site_cpu = (fl["cpu"]["site a"] + fl["cpu"]["site b"]) / 2
-    ref = {"master": site_cpu, "slave": site_cpu, "netem": fl["cpu"]["forwarder"], "demo (supervisor)": site_cpu}
+    ref = floor_cpu(fl)
     out = {f"{n} CPU ÷ floor": (run["cpu"][n] / ref[n], aim) for n, aim in AIMS_CPU.items() if n in run["cpu"]}
     if headless:
-        out["whole demo (cores)"] = (sum(run["cpu"].values()), 0.6)
+        out["whole demo (cores)"] = (sum(run["cpu"].values()), AIM_DEMO_CORES)
     for n, lp in run["loops"].items():
         if lp.get("windows"):
-            out[f"{n} overruns (%)"] = (lp["overrun_rate"] * 100, 0.5)
-            out[f"{n} period p99 (ms)"] = (lp["p99_ms"], 1.5)
-    out["latency p50 ÷ forwarder's"] = (pct(run["latency_ms"], 50) / pct(fl["latency_ms"], 50), 1.3)
+            out[f"{n} overruns (%)"] = (lp["overrun_rate"] * 100, AIM_OVERRUNS_PCT)
+            out[f"{n} period p99 (ms)"] = (lp["p99_ms"], AIM_P99_MS)
+    out["latency p50 ÷ forwarder's"] = (pct(run["latency_ms"], 50) / pct(fl["latency_ms"], 50), AIM_LATENCY)
     for T, e in run["delay_error_ms"].items():
-        out[f"delay error p99 at T = {T:g} s (ms)"] = (abs(pct(e, 99)), 0.5)
+        out[f"delay error p99 at T = {T:g} s (ms)"] = (abs(pct(e, 99)), AIM_DELAY_ERROR_MS)
     return out
 
 
@@ -310,7 +319,7 @@ def summary(rounds: list[tuple[dict, dict[str, dict]]]) -> list[str]:
 
 
 def report(fl: dict, runs: dict[str, dict], load0: float, load1: float, took: float) -> str:
-    site_cpu = (fl["cpu"]["site a"] + fl["cpu"]["site b"]) / 2
+    ref = floor_cpu(fl)
     fl_over = sum(lp["overruns"] for lp in fl["loops"].values()) / sum(lp["ticks"] for lp in fl["loops"].values())
     fl_p99 = max(lp["p99_ms"] for lp in fl["loops"].values())
     fl_lat = pct(fl["latency_ms"], 50)
@@ -329,10 +338,7 @@ def report(fl: dict, runs: dict[str, dict], load0: float, load1: float, took: fl
     lat = fl["latency_ms"]
     rows += ["", f"One-way latency site a → router → forwarder → router → here: p50 {fl_lat:.3f} ms, p99 "
              f"{pct(lat, 99):.3f} ms (n = {lat.size}).", ""]
-    aims = AIMS_CPU
     for title, run in runs.items():
-        ref = {"master": site_cpu, "slave": site_cpu, "netem": fl["cpu"]["forwarder"], "router": fl["cpu"]["router"],
-               "demo (supervisor)": site_cpu}
         total = sum(run["cpu"].values())
         rows += [f"## {title}", "", "| process | CPU (cores) | floor it is held against | ratio | aim |",
                  "|---|---|---|---|---|"]
@@ -340,7 +346,7 @@ def report(fl: dict, runs: dict[str, dict], load0: float, load1: float, took: fl
             r = ref.get(n)
             against = {"netem": "forwarder", "router": "router"}.get(n, "minimal site")
             if r:
-                aim = f"{verdict(v / r, aims[n])}" if n in aims else "–"
+                aim = f"{verdict(v / r, AIMS_CPU[n])}" if n in AIMS_CPU else "–"
                 rows.append(f"| {n} | {v:.3f} | {against} ({r:.3f}) | {v / r:.2f}× | {aim} |")
             else:
                 rows.append(f"| {n} | {v:.3f} | – | – | – |")
@@ -350,21 +356,23 @@ def report(fl: dict, runs: dict[str, dict], load0: float, load1: float, took: fl
             if not lp.get("windows"):
                 rows.append(f"| {n} | no statistics in the window | | | | | |")
                 continue
-            rows.append(f"| {n} | {lp['overrun_rate']:.2%} ({verdict(lp['overrun_rate'] * 100, 0.5, ' %')}) | "
-                        f"{fl_over:.2%} | {lp['p99_ms']:.3f} ({verdict(lp['p99_ms'], 1.5, ' ms')}) | {fl_p99:.3f} | "
+            over = verdict(lp["overrun_rate"] * 100, AIM_OVERRUNS_PCT, " %")
+            rows.append(f"| {n} | {lp['overrun_rate']:.2%} ({over}) | {fl_over:.2%} | {lp['p99_ms']:.3f} "
+                        f"({verdict(lp['p99_ms'], AIM_P99_MS, ' ms')}) | {fl_p99:.3f} | "
                         f"{lp['p99_ms'] / fl_p99:.2f}× | {lp['rate_hz']:.0f} |")
         a = run["latency_ms"]
         a50 = pct(a, 50)
         rows += ["", f"One-way latency master → netem (T = 0) → here: p50 {a50:.3f} ms, p99 {pct(a, 99):.3f} ms "
                  f"(n = {a.size}); against the forwarder's p50: **{a50 / fl_lat:.2f}×** "
-                 f"({verdict(a50 / fl_lat, 1.3)}).", "",
+                 f"({verdict(a50 / fl_lat, AIM_LATENCY)}).", "",
                  "| delay T | error p50 (ms) | error p99 (ms) | error max (ms) | n | aim p99 |",
                  "|---|---|---|---|---|---|"]
         for T, e in run["delay_error_ms"].items():
             rows.append(f"| {T:g} s | {pct(e, 50):+.3f} | {pct(e, 99):+.3f} | {e.max():+.3f} | {e.size} | "
-                        f"{verdict(abs(pct(e, 99)), 0.5, ' ms')} |")
+                        f"{verdict(abs(pct(e, 99)), AIM_DELAY_ERROR_MS, ' ms')} |")
+        met = "met" if total <= AIM_DEMO_CORES else "not met"
         rows += ["", f"The whole demo: {total:.2f} cores of the machine's {cores}"
-                 + (f" (aim ≤ 0.6: {'met' if total <= 0.6 else 'not met'})." if "headless" in title else ".")]
+                 + (f" (aim ≤ {AIM_DEMO_CORES:g}: {met})." if "headless" in title else ".")]
         if total >= 0.9 * cores:
             rows.append(f"Its processes took {total / cores:.0%} of the machine (≥ 90 %: saturated), so their "
                         "figures are what each process got, not what it asked for.")

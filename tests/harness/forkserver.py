@@ -39,6 +39,14 @@ from pathlib import Path
 UNKNOWN = -255
 
 
+def killpg(pgid: int, sig: int) -> None:
+    """``sig`` to the process group ``pgid``; nothing if it is gone already."""
+    try:
+        os.killpg(pgid, sig)
+    except ProcessLookupError:
+        pass
+
+
 class Forked:
     """A forked service, answering as much of :class:`subprocess.Popen` as the harness uses."""
 
@@ -138,10 +146,7 @@ class Server:
 
     def signal(self, pid: int, sig: int) -> None:
         if self.local:
-            try:
-                os.killpg(pid, sig)
-            except ProcessLookupError:
-                pass
+            killpg(pid, sig)
             return
         with self.lock:
             if not self.gone:
@@ -215,10 +220,7 @@ def serve() -> tuple[str, list[str], dict[str, str] | None] | None:
 def _handle(req: dict) -> tuple[str, list[str], dict[str, str] | None] | None:
     """One request: a signal sent, or a child forked; returns the request in the child only."""
     if "signal" in req:
-        try:
-            os.killpg(req["signal"], req["sig"])
-        except ProcessLookupError:
-            pass
+        killpg(req["signal"], req["sig"])
         return None
     pid = os.fork()
     if pid == 0:

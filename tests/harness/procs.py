@@ -10,6 +10,8 @@ import time
 from pathlib import Path
 from typing import Any, Protocol
 
+from tests.harness.forkserver import killpg
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -44,11 +46,8 @@ def signal_group(proc: Process, sig: int) -> None:
     send = getattr(proc, "signal_group", None)
     if send is not None:
         send(sig)
-        return
-    try:
-        os.killpg(proc.pid, sig)
-    except ProcessLookupError:
-        pass
+    else:
+        killpg(proc.pid, sig)
 
 
 def kill(proc: Process, sig: int = signal.SIGKILL) -> None:
