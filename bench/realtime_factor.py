@@ -3,9 +3,9 @@
 Prints a markdown table and writes it to ``docs/bench-core.md``. Every figure is a median over
 repeats measured in this one run, and is also given as a ratio to one Pinocchio ``aba`` call
 measured in the same run (these machines are noisy: compare ratios, not absolute figures across
-runs). Where a tick's time goes is measured on the real loop: each compiled site step, Pinocchio
-pass and message constructor is wrapped with a timer while the loop runs, so the parts are the
-calls a tick really makes, with their real arguments.
+runs). Where a tick's time goes is measured on the real loop: each compiled site step (the
+rigid-body passes run inside them) and message constructor is wrapped with a timer while the loop
+runs, so the parts are the calls a tick really makes, with their real arguments.
 
     python bench/realtime_factor.py [--repeats 5] [--duration 10]
 """
@@ -36,10 +36,9 @@ AIM_TICK_ABA = 25.0  # issue 13: a whole tick <= 25 aba calls
 
 # (label, module holding the name the sites call, name): wrapped with a timer while the loop runs.
 PARTS = [
-    ("Pinocchio passes (robots.dynamics, 3 a tick)", robots, "dynamics"),
-    ("compiled master step (site_step.master_tick)", sites, "master_tick"),
+    ("compiled master step: law, plant, its pass (site_step.master_tick)", sites, "master_tick"),
     ("compiled slave sensing (site_step.slave_sense)", sites, "slave_sense"),
-    ("compiled slave law, safety, plant (site_step.slave_act)", sites, "slave_act"),
+    ("compiled slave law, safety, plant, its 2 passes (site_step.slave_act)", sites, "slave_act"),
     ("MasterState built", sites, "MasterState"),
     ("SlaveState built", sites, "SlaveState"),
 ]

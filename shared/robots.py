@@ -21,6 +21,8 @@ from typing import Literal, NamedTuple
 import numpy as np
 import pinocchio as pin
 
+from teleop_lab.shared import rigid_body
+
 TaskKind = Literal["joint", "planar", "cartesian"]
 
 
@@ -55,12 +57,9 @@ class Robot:
         return {"joint": self.model.nv, "planar": 2, "cartesian": 3}[self.task]
 
     @functools.cached_property
-    def pass_views(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``M`` (row-major), ``nle`` and ``g`` as views of :attr:`data`: what a pass writes, read
-        without a copy or a Python wrapper per tick (Pinocchio's arrays are views that follow the data)."""
-        # Pinocchio's M is column-major; M is symmetric, so its transpose is the same matrix in row-major
-        # order: every robot then hands the compiled steps arrays of one layout (one compilation).
-        return self.data.M.T, self.data.nle, self.data.g
+    def chain(self) -> np.ndarray:
+        """The model and its task frame packed for the compiled passes (:func:`shared.rigid_body.pack`)."""
+        return rigid_body.pack(self.model, self.ee_frame, self.task)
 
     @property
     def q0(self) -> np.ndarray:
@@ -207,16 +206,6 @@ def J(robot: Robot, q: np.ndarray) -> np.ndarray:
 
 
 _EYES: dict[int, np.ndarray] = {}
-_TASK_EYES: dict[int, np.ndarray] = {}
-
-
-def _task_eye(n: int) -> np.ndarray:
-    # The joint task's J for the compiled steps: writable like every other J they are given (a
-    # read-only array is another type to numba, compiled apart); they never write to it.
-    eye = _TASK_EYES.get(n)
-    if eye is None:
-        eye = _TASK_EYES[n] = np.eye(n)
-    return eye
 
 
 def _eye(n: int) -> np.ndarray:
@@ -246,22 +235,12 @@ class Dynamics(NamedTuple):
 
 
 def dynamics(robot: Robot, q: np.ndarray, dq: np.ndarray) -> Dynamics:
-    """``M``, ``C q̇ + g``, ``g``, ``x_task`` and ``J`` at ``(q, q̇)`` from one Pinocchio pass
-    (``computeAllTerms``; the hot path of every tick: the plant, the control law and the hold
-    torque all read this one result).
-
-    ``M``, ``nle`` and ``g`` are Pinocchio's own arrays: valid until the next pass over the same
-    ``robot.data`` (copy what must outlive it).
+    """``M``, ``C q̇ + g``, ``g``, ``x_task`` and ``J`` at ``(q, q̇)`` from one pass
+    (:func:`shared.rigid_body.terms`, checked against Pinocchio's ``computeAllTerms``; the sites'
+    compiled steps call it themselves, once a tick: the plant, the control law and the hold
+    torque all read that one result).
     """
-    model, data = robot.model, robot.data
-    pin.computeAllTerms(model, data, q, dq)
-    M, nle, g = robot.pass_views
-    if robot.task == "joint":
-        return Dynamics(M, nle, g, q, _task_eye(robot.n))
-    m = robot.task_dim
-    Jq = pin.getFrameJacobian(model, data, robot.ee_frame, pin.LOCAL_WORLD_ALIGNED)[:m]
-    x = pin.updateFramePlacement(model, data, robot.ee_frame).translation[:m]
-    return Dynamics(M, nle, g, x, Jq)
+    return Dynamics(*rigid_body.terms(robot.chain, np.asarray(q, float), np.asarray(dq, float)))
 
 
 def with_own_data(robot: Robot) -> Robot:

@@ -1,5 +1,6 @@
-"""The compiled step of each site: one call per tick runs a site's control law, estimator,
-sensors, safety and plant on the site's one Pinocchio pass (:func:`shared.robots.dynamics`).
+"""The compiled step of each site: a site's control law, estimator, sensors, safety and plant
+in one or two calls a tick, on the site's rigid-body passes (:mod:`shared.rigid_body`), which
+these calls compute themselves.
 
 Nothing here is new math: every function called is the one block that defines its equation
 (the law's ``master_step``/``slave_step``, :func:`shared.blocks.observer.estimate`, the sensors,
@@ -18,9 +19,11 @@ from teleop_lab.shared.blocks.environment import wall_force
 from teleop_lab.shared.blocks.law import MASTER_OUT, SLAVE_OUT
 from teleop_lab.shared.blocks.limits import limit_torque
 from teleop_lab.shared.blocks.observer import FINITE_DIFFERENCE, estimate
+from teleop_lab.shared.blocks.operator import hand_inertia
 from teleop_lab.shared.blocks.plant import semi_implicit_euler
 from teleop_lab.shared.blocks.sensors import encoder_reading, force_reading
 from teleop_lab.shared.blocks.smallmat import mtv
+from teleop_lab.shared.rigid_body import pass_size, state_pass, terms, unpack
 
 
 @njit(cache=True)
@@ -65,36 +68,44 @@ def slave_law(code: int, G: np.ndarray, c: np.ndarray, dt: float, X: np.ndarray,
 
 @njit(cache=True)
 def master_tick(code: int, G: np.ndarray, c: np.ndarray, dt: float, X: np.ndarray, q: np.ndarray, dq: np.ndarray,
-                ddq: np.ndarray, f_h: np.ndarray, M: np.ndarray, M_plant: np.ndarray, nle: np.ndarray,
-                D: np.ndarray, g: np.ndarray, J: np.ndarray, has_remote: bool, r_q: np.ndarray, r_dq: np.ndarray,
-                r_f_e: np.ndarray, r_w: np.ndarray, r_e_in: np.ndarray) -> np.ndarray:
-    """The master's law, then its plant (eq. 1 with ``J^T f_h``) on the same pass ``M, h``.
+                ddq: np.ndarray, f_h: np.ndarray, P: np.ndarray, D: np.ndarray, hand_m: float, chain: np.ndarray,
+                has_remote: bool, r_q: np.ndarray, r_dq: np.ndarray, r_f_e: np.ndarray, r_w: np.ndarray,
+                r_e_in: np.ndarray) -> np.ndarray:
+    """The master's law, then its plant (eq. 1 with ``J^T f_h``) on the pass ``P`` at ``(q, q̇)``,
+    then the pass at the new state, which the next tick starts from
+    (:func:`shared.rigid_body.state_pass` on ``chain``): one pass a tick.
 
-    ``M_plant`` is the plant's inertia: ``M``, plus the operator's hand mass ``m Jᵀ J`` when the
-    hand is modelled (shared/blocks/operator.py); the law uses ``M``, its model of the master.
+    The plant's inertia is ``M``, plus the operator's hand mass ``m Jᵀ J`` when the hand is
+    modelled (``hand_m`` > 0, :func:`shared.blocks.operator.hand_inertia`); the law uses ``M``, its
+    model of the master.
 
     The law's state ``X`` is updated in place; everything else comes back in one array
     (:data:`MASTER_FIELDS`, after the header ``(len w, len e_in)``).
     """
+    M, nle, g, _, _, J = unpack(P, q.shape[0], f_h.shape[0])
     h = nle + D * dq
     X1, u, tau_h, tau_f, ddq_ref, tau_port, f_fb, w, e_in, e_out = master_law(
         code, G, c, dt, X, q, dq, ddq, f_h, M, h, g, J, has_remote, r_q, r_dq, r_f_e, r_w, r_e_in)
     X[:] = X1
+    M_plant = M + hand_inertia(hand_m, J) if hand_m > 0.0 else M
     q1, dq1, ddq1 = semi_implicit_euler(M_plant, h, u + tau_h, q, dq, dt)
     head = np.array([float(w.shape[0]), float(e_in.shape[0])])
-    return np.concatenate((head, u, tau_h, tau_f, ddq_ref, tau_port, f_fb, w, e_in, e_out, q1, dq1, ddq1))
+    return np.concatenate((head, u, tau_h, tau_f, ddq_ref, tau_port, f_fb, w, e_in, e_out, q1, dq1, ddq1,
+                           state_pass(chain, q1, dq1)))
 
 
 #: The master's outputs in the array of :func:`master_tick`: name, size (n joints, m task axes,
-#: w or e the law's wave or energy vectors).
+#: w or e the law's wave or energy vectors, p a pass of :func:`shared.rigid_body.state_pass`);
+#: after the new state, the pass at it, for the next tick.
 MASTER_FIELDS = (("u", "n"), ("tau_h", "n"), ("tau_f", "n"), ("ddq_ref", "n"), ("tau_port", "n"), ("f_fb", "m"),
-                 ("w", "w"), ("e_in", "e"), ("e_out", "e"), ("q", "n"), ("dq", "n"), ("ddq", "n"))
+                 ("w", "w"), ("e_in", "e"), ("e_out", "e"), ("q", "n"), ("dq", "n"), ("ddq", "n"), ("pass", "p"))
 #: The slave's sensed values in the array of :func:`slave_sense`.
 SENSE_FIELDS = (("y", "n"), ("f_e_true", "m"), ("f_e", "m"), ("dq_hat", "n"), ("ddq_hat", "n"), ("dq_fd", "n"),
                 ("converged", "1"))
 #: The slave's outputs in the array of :func:`slave_act`.
+#: After the new state, the true pass at it, for the next tick.
 SLAVE_FIELDS = (("u", "n"), ("q_ref", "n"), ("tau_port", "n"), ("I_e", "n"), ("Omega", "n"), ("w", "w"),
-                ("e_in", "e"), ("e_out", "e"), ("q", "n"), ("dq", "n"), ("ddq", "n"))
+                ("e_in", "e"), ("e_out", "e"), ("q", "n"), ("dq", "n"), ("ddq", "n"), ("pass", "p"))
 
 
 class Layout:
@@ -109,7 +120,7 @@ class Layout:
         key = (w, e)
         got = self._slices.get(key)
         if got is None:
-            sizes = {"n": self.n, "m": self.m, "1": 1, "w": w, "e": e}
+            sizes = {"n": self.n, "m": self.m, "1": 1, "w": w, "e": e, "p": pass_size(self.n, self.m)}
             at, parts = (2 if self.header else 0), []
             for _, size in self.fields:
                 parts.append(slice(at, at + sizes[size]))
@@ -133,12 +144,13 @@ def jumped(q: np.ndarray, q_last: np.ndarray, v_max: np.ndarray, span: float) ->
 
 
 @njit(cache=True)
-def slave_sense(q: np.ndarray, dq: np.ndarray, x: np.ndarray, J: np.ndarray, encoder_noise: np.ndarray,
-                resolution: float, force_noise: np.ndarray, wall_normal: np.ndarray, wall_c: np.ndarray,
-                est_code: int, est_c: np.ndarray, XE: np.ndarray, base_c: np.ndarray, XB: np.ndarray) -> np.ndarray:
+def slave_sense(q: np.ndarray, dq: np.ndarray, P: np.ndarray, encoder_noise: np.ndarray, resolution: float,
+                force_noise: np.ndarray, wall_normal: np.ndarray, wall_c: np.ndarray, est_code: int,
+                est_c: np.ndarray, XE: np.ndarray, base_c: np.ndarray, XB: np.ndarray) -> np.ndarray:
     """What the slave's sensors and estimators make of the true state: the wall's force on the
-    true pass, the encoder ``y``, the force sensor, the estimator and the finite-difference
+    true pass ``P``, the encoder ``y``, the force sensor, the estimator and the finite-difference
     baseline (their states ``XE``, ``XB`` updated in place). Returns :data:`SENSE_FIELDS`."""
+    _, _, _, x, _, J = unpack(P, q.shape[0], force_noise.shape[0])
     f_e_true = wall_force(wall_normal, wall_c, x, J, dq)
     y = encoder_reading(q, encoder_noise, resolution)
     f_e = force_reading(f_e_true, force_noise)
@@ -158,15 +170,17 @@ def hold_torque(h: np.ndarray, y: np.ndarray, dq: np.ndarray, q_hold: np.ndarray
 
 @njit(cache=True)
 def slave_act(code: int, G: np.ndarray, c: np.ndarray, dt: float, XC: np.ndarray, holding: bool, blend: float,
-              y: np.ndarray, dq_hat: np.ndarray, ddq_hat: np.ndarray, f_e: np.ndarray, Mn: np.ndarray,
-              nle_n: np.ndarray, D_n: np.ndarray, gn: np.ndarray, Jn: np.ndarray, r_q: np.ndarray, r_dq: np.ndarray,
-              r_ddq: np.ndarray, r_f_e: np.ndarray, r_w: np.ndarray, r_e_in: np.ndarray, r_tau_h: np.ndarray,
-              r_tau_f: np.ndarray, q_cmd: np.ndarray, hold_c: np.ndarray, q_hold: np.ndarray, last_Omega: np.ndarray,
-              last_w: np.ndarray, last_e_in: np.ndarray, last_e_out: np.ndarray, y_prev: np.ndarray,
-              limits: np.ndarray, M: np.ndarray, nle: np.ndarray, D: np.ndarray, J: np.ndarray,
-              f_e_true: np.ndarray, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
-    """The slave's law (or its hold), the limits, then the plant (eq. 2 with ``−J^T f_e``).
+              y: np.ndarray, dq_hat: np.ndarray, ddq_hat: np.ndarray, f_e: np.ndarray, chain_n: np.ndarray,
+              D_n: np.ndarray, r_q: np.ndarray, r_dq: np.ndarray, r_ddq: np.ndarray, r_f_e: np.ndarray,
+              r_w: np.ndarray, r_e_in: np.ndarray, r_tau_h: np.ndarray, r_tau_f: np.ndarray, q_cmd: np.ndarray,
+              hold_c: np.ndarray, q_hold: np.ndarray, last_Omega: np.ndarray, last_w: np.ndarray,
+              last_e_in: np.ndarray, last_e_out: np.ndarray, y_prev: np.ndarray, limits: np.ndarray, P: np.ndarray,
+              D: np.ndarray, chain: np.ndarray, f_e_true: np.ndarray, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
+    """The slave's law (or its hold) on the nominal model's pass at the measured state, the
+    limits, then the plant (eq. 2 with ``−J^T f_e``) on the true pass ``P`` at ``(q, q̇)``, then
+    the true pass at the new state, which the next tick starts from.
 
+    ``chain_n`` and ``chain`` are the nominal and the true model (:func:`shared.rigid_body.pack`);
     ``hold_c = (stiffness, damping)``; ``limits = (v_max, K_v, τ_max)`` as a 3 × n array;
     ``blend`` < 1 mixes the law's torque with the hold's while resuming. The law's state ``XC``
     and the rate-limited reference ``q_cmd`` are updated in place (``q_cmd`` not while holding).
@@ -174,6 +188,8 @@ def slave_act(code: int, G: np.ndarray, c: np.ndarray, dt: float, XC: np.ndarray
     """
     v_max, K_v, tau_max = limits[0], limits[1], limits[2]
     n = y.shape[0]
+    # The law's and the hold's model: the nominal one, where the slave is measured to be.
+    Mn, nle_n, gn, _, Jn = terms(chain_n, y, dq_hat)
     hn = nle_n + D_n * dq_hat  # ĥ(y, dq̂) of the nominal model
     if holding:
         # The law does not run; what it last reported (energies, waves) is kept, the torque and
@@ -207,6 +223,8 @@ def slave_act(code: int, G: np.ndarray, c: np.ndarray, dt: float, XC: np.ndarray
     # torque), and the limit must hold whatever the estimator does; at the limit (20 rad/s)
     # the difference's quantisation error (Δ / Ts = 0.05 rad/s on 17 bits) does not matter.
     u = limit_torque(u, (y - y_prev) / dt, v_max, K_v, tau_max)
+    M, nle, _, _, _, J = unpack(P, n, f_e_true.shape[0])
     q1, dq1, ddq1 = semi_implicit_euler(M, nle + D * dq, u - mtv(J, f_e_true), q, dq, dt)
     head = np.array([float(w.shape[0]), float(e_in.shape[0])])
-    return np.concatenate((head, u, q_ref, tau_port, I_e, Omega, w, e_in, e_out, q1, dq1, ddq1))
+    return np.concatenate((head, u, q_ref, tau_port, I_e, Omega, w, e_in, e_out, q1, dq1, ddq1,
+                           state_pass(chain, q1, dq1)))

@@ -37,6 +37,7 @@ from teleop_lab.shared.factory import (
     with_controller,
 )
 from teleop_lab.shared.messages import MasterState, OperatorCommand, SlaveState, SlaveTruth
+from teleop_lab.shared.rigid_body import pass_slices, state_pass
 from teleop_lab.shared.scenario import Scenario, ScenarioError
 from teleop_lab.shared.seeds import stream_seed
 from teleop_lab.shared.site_step import (
@@ -54,10 +55,28 @@ from teleop_lab.shared.site_step import (
 _NONE = np.zeros(0)
 _asarray = np.asarray
 
+class _PlantSite:
+    """What both sites share: the plant's state ``x`` and the rigid-body pass at it
+    (:func:`shared.rigid_body.state_pass` of ``robot``, the true model), which each tick's compiled
+    step returns for the next; setting ``x`` from outside (a test, a reset) computes it anew."""
+
+    robot: robots.Robot
+    _x: PlantState
+    _pass: np.ndarray
+
+    @property
+    def x(self) -> PlantState:
+        return self._x
+
+    @x.setter
+    def x(self, state: PlantState) -> None:
+        self._x, self._pass = state, state_pass(self.robot.chain, state.q, state.dq)
+
+
 # --- the master site -----------------------------------------------------------------------------
 
 
-class MasterSite:
+class MasterSite(_PlantSite):
     """Operator, master plant (eq. 1) and the master block of the scenario's control law (eq. 3
     for ismc); talks only in messages."""
 
@@ -71,8 +90,8 @@ class MasterSite:
         self.plant = Plant(self.robot, scenario.dt)
         self.x = self.plant.initial_state(np.asarray(cfg.robot.q0) if cfg.robot.q0 else None)
         # The hand (operator.hand = arm) rests where the end effector starts.
-        rest = robots.dynamics(self.robot, self.x.q, self.x.dq).x.copy()
-        self.operator = make_operator(scenario.operator, m, self.robot.task == "joint", rest)
+        self._x_at, self._dx_at = pass_slices(self.robot.n, m)
+        self.operator = make_operator(scenario.operator, m, self.robot.task == "joint", self._pass[self._x_at].copy())
         self.seq = 0
         self._f_e_d = np.zeros(m)
         self._has_remote = False
@@ -133,23 +152,21 @@ class MasterSite:
         self.operator = Operator(dataclasses.replace(op.params, **changes), self.robot.task_dim, op.joint_task, op.rest)
 
     def step(self, t: float) -> MasterState:
-        """One tick at site time ``t``: one Pinocchio pass, the operator, then the law and the
-        plant in one compiled call (:func:`shared.site_step.master_tick`)."""
-        x, law, r = self.x, self.controller, self.robot
-        d = robots.dynamics(r, x.q, x.dq)
-        f_h = np.asarray(self.operator.force(t, d.x, d.J @ x.dq), float)
+        """One tick at site time ``t``: the operator on the pass at the current state, then the
+        law, the plant and the pass at the new state in one compiled call
+        (:func:`shared.site_step.master_tick`)."""
+        x, law, r, op, P = self.x, self.controller, self.robot, self.operator, self._pass
+        f_h = np.asarray(op.force(t, P[self._x_at], P[self._dx_at]), float)
         # The hand's mass moves with the end effector: the plant's, not the law's (it cannot know it).
-        hand = self.operator.hand_inertia(d.J)
-        M_plant = d.M if hand is None else d.M + hand
-        out = master_tick(law.code, law.G, law.c, self.scenario.dt, self.xc, x.q, x.dq, x.ddq, f_h, d.M, M_plant,
-                          d.nle, r.D, d.g, d.J, self._has_remote, *self._remote)
-        u, tau_h, tau_f, ddq_ref, tau_port, f_fb, w, e_in, e_out, q1, dq1, ddq1 = self._layout.views(out)
+        out = master_tick(law.code, law.G, law.c, self.scenario.dt, self.xc, x.q, x.dq, x.ddq, f_h, P, r.D,
+                          op.hand_m, r.chain, self._has_remote, *self._remote)
+        u, tau_h, tau_f, ddq_ref, tau_port, f_fb, w, e_in, e_out, q1, dq1, ddq1, self._pass = self._layout.views(out)
         msg = MasterState(
             seq=self.seq, t_send=t, q=x.q, dq=x.dq, ddq=ddq_ref, tau_h=tau_h, tau_f=tau_f,
             f_h=f_h, f_e_echo=self._f_e_d, u=u, echo_seq=self._echo[0], echo_t_send=self._echo[1],
             w=w, e_in=e_in, e_out=e_out, tau_port=tau_port, f_fb=f_fb,
         )
-        self.x = PlantState(q1, dq1, ddq1)
+        self._x = PlantState(q1, dq1, ddq1)  # its pass came with it
         self.seq += 1
         return msg
 
@@ -167,7 +184,7 @@ class SlaveCounters:
     resyncs: int = 0  # a new sender's lower numbering taken after a hold
 
 
-class SlaveSite:
+class SlaveSite(_PlantSite):
     """Slave plant (eq. 2), wall, sensors, estimator, the slave block of the scenario's control law
     (ISMC, eq. 8–11, for ismc), watchdog and limits.
 
@@ -312,19 +329,18 @@ class SlaveSite:
         """One tick at site time ``t``: the message a real slave would publish; the simulator's
         truth of the same tick is left in :attr:`truth`.
 
-        Two Pinocchio passes (the true model at the true state, for the wall and the plant; the
-        nominal model at the measured position and estimated velocity, for the law and the hold)
-        and two compiled calls (:func:`shared.site_step.slave_sense`, then
-        :func:`shared.site_step.slave_act`); between them only the watchdog's bookkeeping.
+        Two compiled calls (:func:`shared.site_step.slave_sense`, then
+        :func:`shared.site_step.slave_act`), between them only the watchdog's bookkeeping, and two
+        passes over the rigid-body model, both inside the second call: the nominal model at the
+        measured position and estimated velocity (for the law and the hold), and the true model at
+        the new state (for the next tick's wall and plant).
         """
         x, cfg, law, est, r = self.x, self.scenario.slave, self.controller, self.estimator, self.robot
-        d = robots.dynamics(r, x.q, x.dq)
-        wall = self.wall
-        sensed = slave_sense(x.q, x.dq, d.x, d.J, self.encoder.noise(), self.encoder.resolution,
+        P, wall = self._pass, self.wall
+        sensed = slave_sense(x.q, x.dq, P, self.encoder.noise(), self.encoder.resolution,
                              self.force_sensor.noise(), wall.n, wall.coefficients, est.code, est.coefficients, self.xe,
                              self.baseline.coefficients, self.xb)
         y, f_e_true, f_e, dq_hat, ddq_hat, dq_fd, converged = self._sense_layout.views(sensed)
-        dn = robots.dynamics(self.nominal, y, dq_hat)
 
         ref = self._ref
         lost = ref is None or t - self._last_rx > cfg.watchdog_s
@@ -344,10 +360,11 @@ class SlaveSite:
                 self._q_cmd = y.copy() if self._resume_t == t else rm[0].copy()
             q_cmd = self._q_cmd
         blend = (t - self._resume_t) / self.RESUME_S
+        nominal = self.nominal
         out = slave_act(law.code, law.G, law.c, self.scenario.dt, self.xc, self.hold, blend, y, dq_hat, ddq_hat, f_e,
-                        dn.M, dn.nle, self.nominal.D, dn.g, dn.J, *rm, q_cmd, self._hold_c, self._q_hold, *self._last,
-                        self._y_prev, self._limits, d.M, d.nle, r.D, d.J, f_e_true, x.q, x.dq)
-        u, q_ref, tau_port, I_e, Omega, w, e_in, e_out, q1, dq1, ddq1 = self._act_layout.views(out)
+                        nominal.chain, nominal.D, *rm, q_cmd, self._hold_c, self._q_hold, *self._last, self._y_prev,
+                        self._limits, P, r.D, r.chain, f_e_true, x.q, x.dq)
+        u, q_ref, tau_port, I_e, Omega, w, e_in, e_out, q1, dq1, ddq1, self._pass = self._act_layout.views(out)
         self._last = (Omega, w, e_in, e_out)
         self._y_prev = y
         converged = bool(converged[0])
@@ -362,7 +379,7 @@ class SlaveSite:
         )
         # The simulator's truth, kept off the message a real slave would send (an output of its own).
         self.truth = SlaveTruth(seq=self.seq, t_send=t, q=x.q, dq=x.dq, ddq=x.ddq, f_e=f_e_true)
-        self.x = PlantState(q1, dq1, ddq1)
+        self._x = PlantState(q1, dq1, ddq1)  # its pass came with it
         self.seq += 1
         return msg
 

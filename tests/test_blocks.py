@@ -164,7 +164,7 @@ def test_encoder_quantises_and_force_sensor_is_seeded() -> None:
 
 
 def test_plant_and_small_solves_agree_with_pinocchio_and_numpy() -> None:
-    # The compiled plant solves M q̈ = τ − h from the one Pinocchio pass of a tick; it must give
+    # The compiled plant solves M q̈ = τ − h from the one rigid-body pass of a tick; it must give
     # what Pinocchio's own forward dynamics (aba) gives. The compiled force solve must give numpy's.
     from teleop_lab.shared import robots
     from teleop_lab.shared.blocks.plant import Plant, PlantState

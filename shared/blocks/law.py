@@ -11,7 +11,7 @@ module that defines it, with the signature all laws share, so that the compiled 
     slave_step(G, c, dt, X, y, q̇, q̈, f_e, M, h, g, J, q_m, q̇_m, f_e_echo, w_m, e_in_m, q̈_m, τ_h, τ_f)
         -> (X⁺, u, q_ref, τ_port, I_e, Ω, w, e_in, e_out)                           (SLAVE_OUT)
 
-``M, h, g, J`` are the site's one Pinocchio pass (:func:`shared.robots.dynamics`): the master's at
+``M, h, g, J`` are the site's one rigid-body pass (:func:`shared.rigid_body.terms`): the master's at
 its own state, the slave's on its nominal model at the measured position and estimated velocity.
 The master block maps the master's state, the operator's force and the newest slave message to
 ``u_m``; the slave block maps the slave's measured position, estimated velocity/acceleration,

@@ -7,7 +7,7 @@ By default the operator is a pure force source: ``f_h`` is the signal. With ``ha
 the signal is the force the operator *intends*, ``f*``, and it reaches the master through the
 hand's passive impedance, as the two-port analyses of teleoperation (Llewellyn's criterion, eq. 39)
 assume of an operator: ``f_h = f* − b (ẋ) − k (x − x_rest)``, with the hand's mass ``m`` moving
-with the end effector (the master's plant carries ``m Jᵀ J``, :meth:`Operator.hand_inertia`; the
+with the end effector (the master's plant carries ``m Jᵀ J``, :func:`hand_inertia`; the
 master's law does not know it).
 """
 
@@ -139,7 +139,7 @@ class Operator:
 
     def hand_inertia(self, J: np.ndarray) -> np.ndarray | None:
         """``m Jᵀ J``: the hand's mass seen in the master's joint space (None without the arm)."""
-        return self.hand_m * (J.T @ J) if self.arm else None
+        return hand_inertia(self.hand_m, np.ascontiguousarray(J, float)) if self.arm else None
 
     def signal(self, t: float, x: np.ndarray, dx: np.ndarray) -> np.ndarray:
         """What the operator does: the force itself, or with the arm the intended force ``f*``."""
@@ -164,6 +164,20 @@ def hand_force(f_star: np.ndarray, x: np.ndarray, dx: np.ndarray, rest: np.ndarr
                k: float) -> np.ndarray:
     """``f_h = f* − b ẋ − k (x − x_rest)``: the intended force through the hand's damper and spring."""
     return f_star - b * dx - k * (x - rest)
+
+
+@njit(cache=True)
+def hand_inertia(m: float, J: np.ndarray) -> np.ndarray:
+    """``m Jᵀ J``: a hand of mass ``m`` at the end effector, seen in the joint space."""
+    n = J.shape[1]
+    out = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            acc = 0.0
+            for k in range(J.shape[0]):
+                acc += J[k, i] * J[k, j]
+            out[i, j] = m * acc
+    return out
 
 
 @njit(cache=True)
