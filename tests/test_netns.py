@@ -265,8 +265,9 @@ def test_tls_between_sites(hosts: Hosts, tmp_path: Path) -> None:
             "-e", f"tls/{S_ADDR}:{tls_port}", "--delay", str(DELAY))
     print(f"services alive over TLS {h.wait_alive(local, local):.1f} s after start")
     wait_resumed(h.runner("slave"), local)
-    s = probe(h.runner("slave"), {"connect": local, "seconds": 2.0,
-                                  "sub": [K.link_master_state, K.slave_state, K.stats("slave"), K.stats("netem")]})
+    s = probe(h.runner("slave"), {"connect": local, "seconds": 120.0,
+                                  "sub": [K.link_master_state, K.slave_state, K.stats("slave"), K.stats("netem")],
+                                  "until": {K.link_master_state: 400, K.slave_state: 400}})
     # Every master state crossed the TLS link, once, in order; the slave acted on each exactly T later.
     got = [msgspec.msgpack.decode(p, type=list)[1] for _, p in s.samples[K.link_master_state]]
     assert len(got) > 300 and contiguous(got), f"{len(got)} master states crossed over TLS, not one per step"

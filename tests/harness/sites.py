@@ -36,9 +36,10 @@ DT = 1e-3
 # A Zenoh client small enough to pass as `python3 -c` into a container or a network namespace.
 # argv[1] is a JSON spec: "tcp" [[host, port]] to try to connect to (before Zenoh), "connect" one
 # router endpoint, "config" a Zenoh configuration file to start from (e.g. a TLS client's), "get"
-# [[selector, payload]], "sub" [keys] collected for "seconds", "put" [[key, base64 payload, count]]
-# sent 100 a second once the subscribers are declared, "alive" a liveliness key expression. Prints
-# one JSON object; payloads come back base64-encoded.
+# [[selector, payload]], "sub" [keys] collected for "seconds" (with "until" {key: count}: until
+# every such key has that many samples, "seconds" then being the most it waits), "put" [[key, base64
+# payload, count]] sent 100 a second once the subscribers are declared, "alive" a liveliness key
+# expression. Prints one JSON object; payloads come back base64-encoded.
 PROBE = r"""
 import base64, json, socket, sys, time
 spec = json.loads(sys.argv[1])
@@ -70,7 +71,9 @@ if spec.get("connect"):
             for _ in range(count):
                 s.put(key, base64.b64decode(payload))
                 time.sleep(0.01)
-        time.sleep(max(0.0, t_end - time.time()))
+        until = spec.get("until", {})
+        while time.time() < t_end and not (until and all(len(got[k]) >= n for k, n in until.items())):
+            time.sleep(min(0.05, max(0.0, t_end - time.time())))
         for sub in subs:
             sub.undeclare()
         if spec.get("alive"):
@@ -133,17 +136,42 @@ def ms(a: np.ndarray | list[float]) -> str:
 # The checks: what a deployment across two sites must show.
 
 
+#: Samples of each stream :func:`sample_sites` waits for (the checks want more than 200 steps),
+#: and the proxy's stats windows (one a second of wall time).
+SAMPLES, STATS_WINDOWS = 300, 2
+
+
 def sample_sites(master_run: Runner, slave_run: Runner, master_ep: str, slave_ep: str,
-                 seconds: float = 3.0) -> tuple[Probe, Probe]:
-    """Sample both sites at once (so the master's states and the slave's echoes overlap)."""
+                 seconds: float = 120.0) -> tuple[Probe, Probe]:
+    """Sample both sites at once (so the master's states and the slave's echoes overlap), until each
+    stream has :data:`SAMPLES` samples and the proxy :data:`STATS_WINDOWS` stats windows: a count of
+    steps, not a time, so that a slow host gives the checks as much of the run as a fast one
+    (``seconds`` is only the most it waits)."""
     pm = master_run({"connect": master_ep, "seconds": seconds,
-                     "sub": [K.stats("netem"), K.master_state, K.link_slave_state]})
-    ps = slave_run({"connect": slave_ep, "seconds": seconds, "sub": [K.link_master_state, K.slave_state]})
+                     "sub": [K.stats("netem"), K.master_state, K.link_slave_state],
+                     "until": {K.master_state: SAMPLES, K.link_slave_state: SAMPLES, K.stats("netem"): STATS_WINDOWS}})
+    ps = slave_run({"connect": slave_ep, "seconds": seconds, "sub": [K.link_master_state, K.slave_state],
+                    "until": {K.link_master_state: SAMPLES, K.slave_state: SAMPLES}})
     return finish(pm), finish(ps)
 
 
 def contiguous(seqs: list[int]) -> bool:
     return bool(seqs) and seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+
+
+def without_repeats(samples: list[tuple[float, bytes]]) -> list[tuple[float, bytes]]:
+    """``samples`` of a site's state key without a seq seen before, which must then be the same
+    bytes (a site's answer to a resent step, shared/transport/lockstep.py SiteClock)."""
+    first: dict[int, bytes] = {}
+    out = []
+    for t, p in samples:
+        seq = msgspec.msgpack.decode(p, type=list)[1]
+        if seq in first:
+            assert first[seq] == p, f"seq {seq} published twice with different contents"
+            continue
+        first[seq] = p
+        out.append((t, p))
+    return out
 
 
 def check_lockstep_run(m: Probe, s: Probe, delay: float = DELAY, jitter: float = 0.0, loss: float = 0.0,
@@ -155,6 +183,10 @@ def check_lockstep_run(m: Probe, s: Probe, delay: float = DELAY, jitter: float =
     d = round(delay / DT)
     streams = {key: probe_.samples.get(key, []) for probe_, key in
                ((m, K.master_state), (m, K.link_slave_state), (s, K.slave_state), (s, K.link_master_state))}
+    # A site answers a step the proxy sent again (no answer within RESEND_S of wall time: a starved
+    # host) with the state it already sent, on its own key; the proxy forwards no such repeat.
+    for key in (K.master_state, K.slave_state):
+        streams[key] = without_repeats(streams[key])
     seqs = {key: [msgspec.msgpack.decode(p, type=list)[1] for _, p in got] for key, got in streams.items()}
     for key, seq in seqs.items():
         # The sites publish every step; the proxy's copies lack only what its loss draws dropped.
@@ -200,7 +232,8 @@ def check_runtime_delay(master_run: Runner, master_ep: str, new_delay: float, ji
     # only messages sent after the change.
     end = time.monotonic() + 120
     while time.monotonic() < end:
-        p = probe(master_run, {"connect": master_ep, "seconds": 2.2, "sub": [K.stats("netem")]})
+        p = probe(master_run, {"connect": master_ep, "seconds": 30.0, "sub": [K.stats("netem")],
+                               "until": {K.stats("netem"): STATS_WINDOWS}})
         last = p.json(K.stats("netem"))[-1]
         hold = last["master/state"]["hold_ms"]
         if hold["p50"] is not None and new_delay * 1e3 - 1e-6 <= hold["p50"] <= hold["max"] <= \
