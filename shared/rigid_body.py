@@ -320,5 +320,5 @@ def pass_slices(n: int, m: int) -> tuple[slice, slice]:
 
 
 def pass_size(n: int, m: int) -> int:
-    """The length of a :func:`state_pass` array."""
-    return n * n + 2 * n + 2 * m + m * n
+    """The length of a :func:`state_pass` array: ``J`` after ``ẋ``."""
+    return pass_slices(n, m)[1].stop + m * n

@@ -235,10 +235,10 @@ class Dynamics(NamedTuple):
 
 
 def dynamics(robot: Robot, q: np.ndarray, dq: np.ndarray) -> Dynamics:
-    """``M``, ``C q̇ + g``, ``g``, ``x_task`` and ``J`` at ``(q, q̇)`` from one pass
-    (:func:`shared.rigid_body.terms`, checked against Pinocchio's ``computeAllTerms``; the sites'
-    compiled steps call it themselves, once a tick: the plant, the control law and the hold
-    torque all read that one result).
+    """``M``, ``C q̇ + g``, ``g``, ``x_task`` and ``J`` at ``(q, q̇)`` from one pass of
+    :func:`shared.rigid_body.terms` (checked against Pinocchio's ``computeAllTerms``), for Python
+    callers; the sites' compiled steps call ``terms`` and ``state_pass`` themselves, and each tick's
+    plant, control law and hold torque read one such pass.
     """
     return Dynamics(*rigid_body.terms(robot.chain, np.asarray(q, float), np.asarray(dq, float)))
 

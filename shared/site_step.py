@@ -113,24 +113,20 @@ SLAVE_FIELDS = (("u", "n"), ("q_ref", "n"), ("tau_port", "n"), ("I_e", "n"), ("O
 
 class Layout:
     """Where each field of a compiled step's output array lies, for one site (``n`` joints, ``m``
-    task axes); the slices are made once per size of the law's wave and energy vectors."""
+    task axes); :meth:`views` makes the slices once per size of the law's wave and energy vectors."""
 
     def __init__(self, fields: tuple[tuple[str, str], ...], n: int, m: int, header: bool = True) -> None:
         self.fields, self.n, self.m, self.header = fields, n, m, header
-        self._slices: dict[tuple[int, int], tuple[slice, ...]] = {}
+        # Per size of the wave and energy vectors, all the slices of one output array.
         self._getters: dict[tuple[int, int], Callable[[np.ndarray], tuple[np.ndarray, ...]]] = {}
 
     def slices(self, w: int, e: int) -> tuple[slice, ...]:
-        key = (w, e)
-        got = self._slices.get(key)
-        if got is None:
-            sizes = {"n": self.n, "m": self.m, "1": 1, "w": w, "e": e, "p": pass_size(self.n, self.m)}
-            at, parts = (2 if self.header else 0), []
-            for _, size in self.fields:
-                parts.append(slice(at, at + sizes[size]))
-                at += sizes[size]
-            got = self._slices[key] = tuple(parts)
-        return got
+        sizes = {"n": self.n, "m": self.m, "1": 1, "w": w, "e": e, "p": pass_size(self.n, self.m)}
+        at, parts = (2 if self.header else 0), []
+        for _, size in self.fields:
+            parts.append(slice(at, at + sizes[size]))
+            at += sizes[size]
+        return tuple(parts)
 
     def views(self, out: np.ndarray) -> tuple[np.ndarray, ...]:
         """The fields of one output array as views (no copies), in ``fields`` order."""
