@@ -13,6 +13,10 @@
    over) the one-way latency master → netem → ``link/master/state`` at ``T = 0`` and the delay
    error at ``T`` = 0.25, 0.5 and 2 s (set at run time through netem's queryable).
 
+Each process's CPU is also split between the threads Python started (a site's tick, netem's
+release threads) and the threads of Zenoh's runtime (whose share includes the Python of a callback
+subscriber): where a service's time goes beyond the floor's.
+
 Every figure of a service is also printed as a ratio to the floor's in this same run (site services
 to the minimal site, netem to the forwarder, the latency to the forwarder's) and held against the
 aims of the cost-per-tick issue. The **delay error** is the age on arrival (here, minus the master's
@@ -135,12 +139,36 @@ def children(pid: int) -> dict[str, int]:
     return out
 
 
-def shares(pids: dict[str, int], seconds: float) -> dict[str, float]:
-    """Per process: CPU seconds over ``seconds`` of wall time, as a share of one core."""
+def thread_cpu_s(pid: int) -> dict[str, float]:
+    """CPU seconds of a process's live threads, per :data:`GROUPS` (a thread that ended is not counted)."""
+    out = dict.fromkeys(GROUPS, 0.0)
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            comm = (task / "comm").read_text().strip()
+            fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:  # the thread ended meanwhile
+            continue
+        group = GROUPS[0] if comm.startswith("python") else GROUPS[1]
+        out[group] += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return out
+
+
+#: Where a process's CPU goes: threads that Python started (the main thread's tick, a release
+#: thread; CPython names them after the executable) and the threads of Zenoh's runtime (tx-, rx-,
+#: net-, acc-…; a Python callback subscriber runs its Python on these).
+GROUPS = ("Python's threads", "Zenoh's threads")
+
+
+def shares(pids: dict[str, int], seconds: float) -> tuple[dict[str, float], dict[str, dict[str, float]]]:
+    """Per process: CPU seconds over ``seconds`` of wall time as a share of one core, and that
+    share per thread group (:data:`GROUPS`)."""
     t0, c0 = time.monotonic(), {n: cpu_s(p) for n, p in pids.items()}
+    g0 = {n: thread_cpu_s(p) for n, p in pids.items()}
     time.sleep(seconds)
     dt = time.monotonic() - t0
-    return {n: (cpu_s(p) - c0[n]) / dt for n, p in pids.items()}
+    g1 = {n: thread_cpu_s(p) for n, p in pids.items()}
+    split = {n: {g: (g1[n][g] - g0[n][g]) / dt for g in GROUPS} for n in pids}
+    return {n: (cpu_s(p) - c0[n]) / dt for n, p in pids.items()}, split
 
 
 def stop(procs: list[subprocess.Popen]) -> None:
@@ -199,12 +227,13 @@ def floor() -> dict:
         procs.append(spawn("-c", MINIMAL, ep, "a/out", "a/in", repr(run_s), stdout=subprocess.PIPE))
         procs.append(spawn("-c", MINIMAL, ep, "a/in", "b/in", repr(run_s), stdout=subprocess.PIPE))
         time.sleep(WARMUP_S)
-        cpu = shares(dict(zip(("router", "forwarder", "site a", "site b"), (p.pid for p in procs), strict=True)),
-                     WINDOW_S)
+        cpu, split = shares(dict(zip(("router", "forwarder", "site a", "site b"), (p.pid for p in procs),
+                                     strict=True)), WINDOW_S)
         with client(ep) as s:
             lat = ages_ms(s, "b/in", LATENCY_S, "double")
         loops = [json.loads(p.communicate(timeout=30)[0].strip().splitlines()[-1]) for p in procs[2:]]
-        return {"cpu": cpu, "latency_ms": lat, "loops": dict(zip(("site a", "site b"), loops, strict=True))}
+        return {"cpu": cpu, "split": split, "latency_ms": lat,
+                "loops": dict(zip(("site a", "site b"), loops, strict=True))}
     finally:
         stop(procs)
 
@@ -228,7 +257,7 @@ def demo(*extra: str) -> dict:
             time.sleep(WARMUP_S)
             pids = children(proc.pid) | {"demo (supervisor)": proc.pid}
             t0 = time.time()
-            cpu = shares(pids, WINDOW_S)
+            cpu, split = shares(pids, WINDOW_S)
             t1 = time.time()
             loops = {n: live.loop_summary([w for w in stats.get(n) if t0 <= w["loop"]["t"] <= t1], skip=0)
                      for n in ("master", "slave")}
@@ -241,7 +270,7 @@ def demo(*extra: str) -> dict:
                     raise RuntimeError(f"netem refused delay {T}: {reply.err.payload.to_string()}")
                 time.sleep(T + 1.0)  # let what was sent before the change drain
                 errors[T] = ages_ms(s, K.link_master_state, DELAY_WINDOW_S, "header") - T * 1e3 - pct(lat, 50)
-        return {"cpu": cpu, "loops": loops, "latency_ms": lat, "delay_error_ms": errors}
+        return {"cpu": cpu, "split": split, "loops": loops, "latency_ms": lat, "delay_error_ms": errors}
     finally:
         proc.terminate()
         try:
@@ -330,26 +359,27 @@ def report(fl: dict, runs: dict[str, dict], load0: float, load1: float, took: fl
             "loops: the sites' own statistics over the same window; latencies: arrival at a client of the same "
             "router minus the sender's stamp.", "",
             "## The floor", "",
-            "| process | CPU (cores) | overruns | period p99 (ms) |", "|---|---|---|---|"]
+            f"| process | CPU (cores) | {' | '.join(GROUPS)} | overruns | period p99 (ms) |",
+            "|---|---|---|---|---|---|"]
     for n, v in fl["cpu"].items():
         lp = fl["loops"].get(n)
-        rows.append(f"| {n} | {v:.3f} | " + (f"{lp['overruns'] / lp['ticks']:.2%} | {lp['p99_ms']:.3f} |" if lp
-                                             else "– | – |"))
+        rows.append(f"| {n} | {v:.3f} | {_split(fl, n)} | "
+                    + (f"{lp['overruns'] / lp['ticks']:.2%} | {lp['p99_ms']:.3f} |" if lp else "– | – |"))
     lat = fl["latency_ms"]
     rows += ["", f"One-way latency site a → router → forwarder → router → here: p50 {fl_lat:.3f} ms, p99 "
              f"{pct(lat, 99):.3f} ms (n = {lat.size}).", ""]
     for title, run in runs.items():
         total = sum(run["cpu"].values())
-        rows += [f"## {title}", "", "| process | CPU (cores) | floor it is held against | ratio | aim |",
-                 "|---|---|---|---|---|"]
+        rows += [f"## {title}", "", f"| process | CPU (cores) | {' | '.join(GROUPS)} | floor it is held against | "
+                 "ratio | aim |", "|---|---|---|---|---|---|---|"]
         for n, v in run["cpu"].items():
             r = ref.get(n)
             against = {"netem": "forwarder", "router": "router"}.get(n, "minimal site")
             if r:
                 aim = f"{verdict(v / r, AIMS_CPU[n])}" if n in AIMS_CPU else "–"
-                rows.append(f"| {n} | {v:.3f} | {against} ({r:.3f}) | {v / r:.2f}× | {aim} |")
+                rows.append(f"| {n} | {v:.3f} | {_split(run, n)} | {against} ({r:.3f}) | {v / r:.2f}× | {aim} |")
             else:
-                rows.append(f"| {n} | {v:.3f} | – | – | – |")
+                rows.append(f"| {n} | {v:.3f} | {_split(run, n)} | – | – | – |")
         rows += ["", "| loop | overruns | floor's | period p99 (ms) | floor's | ratio | rate (Hz) |",
                  "|---|---|---|---|---|---|---|"]
         for n, lp in run["loops"].items():
@@ -378,6 +408,11 @@ def report(fl: dict, runs: dict[str, dict], load0: float, load1: float, took: fl
                         "figures are what each process got, not what it asked for.")
         rows.append("")
     return "\n".join(rows)
+
+
+def _split(run: dict, name: str) -> str:
+    """A process's CPU per thread group (:data:`GROUPS`), as table cells."""
+    return " | ".join(f"{run['split'][name][g]:.3f}" for g in GROUPS)
 
 
 def main() -> None:

@@ -22,7 +22,7 @@ from teleop_lab.shared.blocks.environment import wall_force
 from teleop_lab.shared.blocks.law import MASTER_OUT, SLAVE_OUT
 from teleop_lab.shared.blocks.limits import limit_torque
 from teleop_lab.shared.blocks.observer import FINITE_DIFFERENCE, estimate
-from teleop_lab.shared.blocks.operator import hand_inertia
+from teleop_lab.shared.blocks.operator import hand_inertia, operator_force
 from teleop_lab.shared.blocks.plant import semi_implicit_euler
 from teleop_lab.shared.blocks.sensors import encoder_reading, force_reading
 from teleop_lab.shared.blocks.smallmat import mtv
@@ -71,12 +71,14 @@ def slave_law(code: int, G: np.ndarray, c: np.ndarray, dt: float, X: np.ndarray,
 
 @njit(cache=True)
 def master_tick(code: int, G: np.ndarray, c: np.ndarray, dt: float, X: np.ndarray, q: np.ndarray, dq: np.ndarray,
-                ddq: np.ndarray, f_h: np.ndarray, P: np.ndarray, D: np.ndarray, hand_m: float, chain: np.ndarray,
-                has_remote: bool, r_q: np.ndarray, r_dq: np.ndarray, r_f_e: np.ndarray, r_w: np.ndarray,
-                r_e_in: np.ndarray) -> np.ndarray:
-    """The master's law, then its plant (eq. 1 with ``J^T f_h``) on the pass ``P`` at ``(q, q̇)``,
-    then the pass at the new state, which the next tick starts from
-    (:func:`shared.rigid_body.state_pass` on ``chain``): one pass a tick.
+                ddq: np.ndarray, t: float, op_c: np.ndarray, P: np.ndarray, D: np.ndarray, hand_m: float,
+                chain: np.ndarray, has_remote: bool, r_q: np.ndarray, r_dq: np.ndarray, r_f_e: np.ndarray,
+                r_w: np.ndarray, r_e_in: np.ndarray) -> np.ndarray:
+    """The operator's force ``f_h`` at time ``t`` on the end effector's state of the pass ``P``
+    (:func:`shared.blocks.operator.operator_force` on ``op_c``, the operator's coefficients), the
+    master's law, then its plant (eq. 1 with ``J^T f_h``) on the pass ``P`` at ``(q, q̇)``, then the
+    pass at the new state, which the next tick starts from (:func:`shared.rigid_body.state_pass`
+    on ``chain``): one pass a tick.
 
     The plant's inertia is ``M``, plus the operator's hand mass ``m Jᵀ J`` when the hand is
     modelled (``hand_m`` > 0, :func:`shared.blocks.operator.hand_inertia`); the law uses ``M``, its
@@ -85,7 +87,8 @@ def master_tick(code: int, G: np.ndarray, c: np.ndarray, dt: float, X: np.ndarra
     The law's state ``X`` is updated in place; everything else comes back in one array
     (:data:`MASTER_FIELDS`, after the header ``(len w, len e_in)``).
     """
-    M, nle, g, _, _, J = unpack(P, q.shape[0], f_h.shape[0])
+    M, nle, g, x, dx, J = unpack(P, q.shape[0], int(op_c[10]))
+    f_h = operator_force(op_c, t, x, dx)
     h = nle + D * dq
     X1, u, tau_h, tau_f, ddq_ref, tau_port, f_fb, w, e_in, e_out = master_law(
         code, G, c, dt, X, q, dq, ddq, f_h, M, h, g, J, has_remote, r_q, r_dq, r_f_e, r_w, r_e_in)
@@ -93,15 +96,16 @@ def master_tick(code: int, G: np.ndarray, c: np.ndarray, dt: float, X: np.ndarra
     M_plant = M + hand_inertia(hand_m, J) if hand_m > 0.0 else M
     q1, dq1, ddq1 = semi_implicit_euler(M_plant, h, u + tau_h, q, dq, dt)
     head = np.array([float(w.shape[0]), float(e_in.shape[0])])
-    return np.concatenate((head, u, tau_h, tau_f, ddq_ref, tau_port, f_fb, w, e_in, e_out, q1, dq1, ddq1,
+    return np.concatenate((head, f_h, u, tau_h, tau_f, ddq_ref, tau_port, f_fb, w, e_in, e_out, q1, dq1, ddq1,
                            state_pass(chain, q1, dq1)))
 
 
-#: The master's outputs in the array of :func:`master_tick`: name, size (n joints, m task axes,
-#: w or e the law's wave or energy vectors, p a pass of :func:`shared.rigid_body.state_pass`);
-#: after the new state, the pass at it, for the next tick.
-MASTER_FIELDS = (("u", "n"), ("tau_h", "n"), ("tau_f", "n"), ("ddq_ref", "n"), ("tau_port", "n"), ("f_fb", "m"),
-                 ("w", "w"), ("e_in", "e"), ("e_out", "e"), ("q", "n"), ("dq", "n"), ("ddq", "n"), ("pass", "p"))
+#: The master's outputs in the array of :func:`master_tick` (first the operator's force): name,
+#: size (n joints, m task axes, w or e the law's wave or energy vectors, p a pass of
+#: :func:`shared.rigid_body.state_pass`); after the new state, the pass at it, for the next tick.
+MASTER_FIELDS = (("f_h", "m"), ("u", "n"), ("tau_h", "n"), ("tau_f", "n"), ("ddq_ref", "n"), ("tau_port", "n"),
+                 ("f_fb", "m"), ("w", "w"), ("e_in", "e"), ("e_out", "e"), ("q", "n"), ("dq", "n"), ("ddq", "n"),
+                 ("pass", "p"))
 #: The slave's sensed values in the array of :func:`slave_sense`.
 SENSE_FIELDS = (("y", "n"), ("f_e_true", "m"), ("f_e", "m"), ("dq_hat", "n"), ("ddq_hat", "n"), ("dq_fd", "n"),
                 ("converged", "1"))

@@ -90,8 +90,8 @@ class MasterSite(_PlantSite):
         self.plant = Plant(self.robot, scenario.dt)
         self.x = self.plant.initial_state(np.asarray(cfg.robot.q0) if cfg.robot.q0 else None)
         # The hand (operator.hand = arm) rests where the end effector starts.
-        self._x_at, self._dx_at = pass_slices(self.robot.n, m)
-        self.operator = make_operator(scenario.operator, m, self.robot.task == "joint", self._pass[self._x_at].copy())
+        x_at, _ = pass_slices(self.robot.n, m)
+        self.operator = make_operator(scenario.operator, m, self.robot.task == "joint", self._pass[x_at].copy())
         self.seq = 0
         self._f_e_d = np.zeros(m)
         self._has_remote = False
@@ -152,15 +152,14 @@ class MasterSite(_PlantSite):
         self.operator = Operator(dataclasses.replace(op.params, **changes), self.robot.task_dim, op.joint_task, op.rest)
 
     def step(self, t: float) -> MasterState:
-        """One tick at site time ``t``: the operator on the pass at the current state, then the
-        law, the plant and the pass at the new state in one compiled call
-        (:func:`shared.site_step.master_tick`)."""
-        x, law, r, op, P = self.x, self.controller, self.robot, self.operator, self._pass
-        f_h = np.asarray(op.force(t, P[self._x_at], P[self._dx_at]), float)
+        """One tick at site time ``t``: the operator on the pass at the current state, the law, the
+        plant and the pass at the new state in one compiled call (:func:`shared.site_step.master_tick`)."""
+        x, law, r, op = self.x, self.controller, self.robot, self.operator
         # The hand's mass moves with the end effector: the plant's, not the law's (it cannot know it).
-        out = master_tick(law.code, law.G, law.c, self.scenario.dt, self.xc, x.q, x.dq, x.ddq, f_h, P, r.D,
-                          op.hand_m, r.chain, self._has_remote, *self._remote)
-        u, tau_h, tau_f, ddq_ref, tau_port, f_fb, w, e_in, e_out, q1, dq1, ddq1, self._pass = self._layout.views(out)
+        out = master_tick(law.code, law.G, law.c, self.scenario.dt, self.xc, x.q, x.dq, x.ddq, t, op.coefficients,
+                          self._pass, r.D, op.hand_m, r.chain, self._has_remote, *self._remote)
+        (f_h, u, tau_h, tau_f, ddq_ref, tau_port, f_fb, w, e_in, e_out, q1, dq1, ddq1,
+         self._pass) = self._layout.views(out)
         msg = MasterState(
             seq=self.seq, t_send=t, q=x.q, dq=x.dq, ddq=ddq_ref, tau_h=tau_h, tau_f=tau_f,
             f_h=f_h, f_e_echo=self._f_e_d, u=u, echo_seq=self._echo[0], echo_t_send=self._echo[1],

@@ -183,3 +183,30 @@ def test_plant_and_small_solves_agree_with_pinocchio_and_numpy() -> None:
         assert task_force(J, tau) == pytest.approx(np.linalg.lstsq(J.T, tau, rcond=None)[0], rel=1e-8, abs=1e-10)
     x, ok = solve(np.array([[1.0, 2.0], [2.0, 4.0]]), np.ones(2))
     assert not ok and np.array_equal(x, np.zeros(2))  # singular: said, not divided by zero
+
+
+@pytest.mark.parametrize("overrides", [
+    {},  # the scenario's random operator
+    {"operator.kind": "sine", "operator.amplitude": [1.0, 0.5], "operator.phase": [0.0, 1.0]},
+    {"operator.kind": "chirp", "operator.amplitude": [0.8]},
+    {"operator.kind": "step", "operator.amplitude": [1.0, -1.0], "operator.start_s": 0.05, "operator.stop_s": 0.15},
+    {"operator.kind": "coupling", "operator.target": [0.3, 0.2], "operator.hand.kind": "arm"},
+    {"operator.kind": "sine", "operator.amplitude": [1.0], "operator.hand.kind": "arm"},
+])
+def test_the_master_step_applies_the_operators_force_at_the_end_effectors_state(overrides: dict) -> None:
+    """The force in each master message is ``Operator.force`` at the task position and velocity of
+    the state the message reports (the compiled step computes it from its own rigid-body pass)."""
+    from teleop_lab.shared import robots
+    from teleop_lab.shared.loop import build
+    from teleop_lab.shared.scenario import load
+
+    loop = build(load("paper-2dof-random", {"duration": 0.3, **overrides}))
+    master = loop.master
+    op, r = master.operator, master.robot
+    moved = 0.0
+    for k in range(250):
+        m, _, _ = loop.step(k * 1e-3)
+        want = op.force(k * 1e-3, robots.x_task(r, m.q), robots.J(r, m.q) @ m.dq)
+        np.testing.assert_allclose(m.f_h, want, rtol=1e-12, atol=1e-12)
+        moved = max(moved, float(np.abs(m.f_h).max()))
+    assert moved > 0.05  # the operator acted: the identity was checked on a force, not on zeros

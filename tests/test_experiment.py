@@ -10,7 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from teleop_lab.shared.analysis.series import MASTER_FIELDS, SLAVE_FIELDS, Recorder
+from teleop_lab.shared.codec import encode, master_state_decoder, slave_state_decoder
 from teleop_lab.shared.experiment import run
+from teleop_lab.shared.loop import build
 from teleop_lab.shared.scenario import load
 
 PAPER = ["paper-1dof", "paper-1dof-delay", "paper-2dof-sine", "paper-2dof-random", "paper-2dof-contact"]
@@ -70,3 +73,28 @@ def test_the_slave_holds_still_until_the_first_master_message_arrives() -> None:
     before = s["t"] < 0.5
     assert s["hold"][before].all() and not s["hold"][s["t"] > 0.6].any()
     assert np.max(np.abs(s["q_s"][before])) < 1e-3
+
+
+def test_the_series_are_the_message_fields_stacked_as_float64_from_arrays_and_decoded_messages_alike() -> None:
+    loop = build(load("paper-2dof-sine", {"duration": 0.1}))
+    live, decoded = Recorder(), Recorder()
+    dm, ds = master_state_decoder(2), slave_state_decoder(2)
+    msgs = []
+    for k in range(60):
+        m, s, truth = loop.step(k * 1e-3)
+        msgs.append((m, s))
+        live.add(k * 1e-3, m, s, truth)
+        decoded.add(k * 1e-3, dm.decode(encode(m)), ds.decode(encode(s)), None)
+    a, b = live.arrays(), decoded.arrays()
+    for name, attr in MASTER_FIELDS.items():
+        want = np.array([np.asarray(getattr(m, attr), float) for m, _ in msgs])
+        assert a[name].dtype == b[name].dtype == np.float64 and a[name].shape == (60, want.shape[1]), name
+        np.testing.assert_array_equal(a[name], want)
+        np.testing.assert_array_equal(b[name], want)
+    for name, attr in SLAVE_FIELDS.items():
+        want = np.array([np.asarray(getattr(s, attr), float) for _, s in msgs])
+        assert a[name].dtype == b[name].dtype == np.float64, name
+        np.testing.assert_array_equal(a[name], want)
+        np.testing.assert_array_equal(b[name], want)
+    # A record without the simulator's truth: NaN truth series of the right shapes.
+    assert np.isnan(b["q_s"]).all() and b["q_s"].shape == a["q_s"].shape

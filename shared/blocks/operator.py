@@ -128,14 +128,13 @@ class Operator:
             self._phi = rng.uniform(0, 2 * math.pi, size=(task_dim, k))
             self._w = rng.uniform(0.5, 1.0, size=(task_dim, k))
             self._w *= math.sqrt(2.0) / np.linalg.norm(self._w, axis=1, keepdims=True)
-        self._zero = np.zeros(task_dim)
+        #: The operator as one array, for :func:`operator_force` (the master's compiled step takes it).
+        self.coefficients = self._pack()
 
     def force(self, t: float, x: np.ndarray, dx: np.ndarray) -> np.ndarray:
-        """``f_h`` at the end effector: the signal, through the hand with ``hand.kind = "arm"``."""
-        f = self.signal(t, x, dx)
-        if self.arm and self.params.kind != "coupling":
-            return hand_force(f, x, dx, self.rest, self.hand_b, self.hand_k)
-        return f
+        """``f_h`` at the end effector: the signal, through the hand with ``hand.kind = "arm"``
+        (:func:`operator_force` on :attr:`coefficients`, as the master's compiled step calls it)."""
+        return operator_force(self.coefficients, t, np.asarray(x, float), np.asarray(dx, float))
 
     def hand_inertia(self, J: np.ndarray) -> np.ndarray | None:
         """``m Jᵀ J``: the hand's mass seen in the master's joint space (None without the arm)."""
@@ -143,23 +142,86 @@ class Operator:
 
     def signal(self, t: float, x: np.ndarray, dx: np.ndarray) -> np.ndarray:
         """What the operator does: the force itself, or with the arm the intended force ``f*``."""
-        p = self.params
-        if p.kind == "off" or t < p.start_s or (p.stop_s > 0.0 and t >= p.stop_s):
-            return self._zero
-        if p.kind == "coupling":
-            assert self.target is not None
-            return p.stiffness * (self.target - x) - p.damping * dx
-        tau = t - p.start_s
-        if p.kind == "sine":
-            return self.A * np.sin(2 * math.pi * p.frequency_hz * tau + self.phase)
-        if p.kind == "step":
-            return self.A
-        if p.kind == "chirp":
-            rate = (p.frequency_end_hz - p.frequency_hz) / max(p.duration_s, 1e-9)
-            return self.A * math.sin(2 * math.pi * (p.frequency_hz * tau + 0.5 * rate * tau * tau))
-        return _sum_of_sines(self.A, self._w, self._f, self._phi, tau)
+        return operator_signal(self.coefficients, t, np.asarray(x, float), np.asarray(dx, float))
+
+    def _pack(self) -> np.ndarray:
+        """:attr:`coefficients`: the operator as one array (layout: :func:`_unpack`)."""
+        p, m = self.params, self.m
+        code = _CODES[p.kind]
+        # The chirp's sweep rate, as its phase uses it (f0 τ + ½ rate τ²).
+        rate = (p.frequency_end_hz - p.frequency_hz) / max(p.duration_s, 1e-9)
+        through_hand = self.arm and p.kind != "coupling"  # coupling keeps its own spring-damper as the hand's
+        if p.kind == "random":
+            f, w, phi = self._f, self._w, self._phi
+        else:
+            f, w, phi = np.zeros(0), np.zeros((m, 0)), np.zeros((m, 0))
+        target = self.target if self.target is not None and self.target.shape == (m,) else np.zeros(m)
+        head = [float(code), p.start_s, p.stop_s, p.frequency_hz, rate, p.stiffness, p.damping,
+                1.0 if through_hand else 0.0, self.hand_b, self.hand_k, float(m), float(f.shape[0])]
+        return np.concatenate((np.array(head, float), self.A, self.phase, target, self.rest, f, w.ravel(),
+                               phi.ravel()))
 
 
+#: The signal kinds as :func:`operator_signal` knows them (``coefficients[0]``).
+_CODES = {"off": 0, "coupling": 1, "sine": 2, "step": 3, "chirp": 4, "random": 5}
+_HEAD = 12  # scalars before the vectors in ``coefficients`` (Operator._pack)
+
+
+@njit(cache=True)
+def _unpack(c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                    np.ndarray]:
+    """``A, phase, target, rest`` (m each), the random signal's ``f`` (k) and ``w, φ`` (m × k)."""
+    m, k = int(c[10]), int(c[11])
+    at = _HEAD
+    A, phase, target, rest = c[at:at + m], c[at + m:at + 2 * m], c[at + 2 * m:at + 3 * m], c[at + 3 * m:at + 4 * m]
+    at += 4 * m
+    f = c[at:at + k]
+    w = c[at + k:at + k + m * k].reshape((m, k))
+    phi = c[at + k + m * k:at + k + 2 * m * k].reshape((m, k))
+    return A, phase, target, rest, f, w, phi
+
+
+@njit(cache=True)
+def operator_signal(c: np.ndarray, t: float, x: np.ndarray, dx: np.ndarray) -> np.ndarray:
+    """The operator's signal at ``t`` (``c``: :attr:`Operator.coefficients`): the force itself, or
+    with the arm the intended force ``f*``. Outside ``[start_s, stop_s)`` (and for ``off``): zero."""
+    code, start, stop = int(c[0]), c[1], c[2]
+    A, phase, target, _, f, w, phi = _unpack(c)
+    m = A.shape[0]
+    out = np.zeros(m)
+    if code == 0 or t < start or (stop > 0.0 and t >= stop):
+        return out
+    if code == 1:  # coupling: a spring-damper to the target
+        for i in range(m):
+            out[i] = c[5] * (target[i] - x[i]) - c[6] * dx[i]
+        return out
+    tau = t - start
+    if code == 2:  # sine
+        arg = 2.0 * math.pi * c[3] * tau
+        for i in range(m):
+            out[i] = A[i] * math.sin(arg + phase[i])
+    elif code == 3:  # step
+        out[:] = A
+    elif code == 4:  # chirp from frequency_hz at the sweep rate c[4]
+        v = math.sin(2.0 * math.pi * (c[3] * tau + 0.5 * c[4] * tau * tau))
+        for i in range(m):
+            out[i] = A[i] * v
+    else:  # random: band-limited, a sum of sines with seeded phases (Operator.__init__)
+        out = _sum_of_sines(A, w, f, phi, tau)
+    return out
+
+
+@njit(cache=True)
+def operator_force(c: np.ndarray, t: float, x: np.ndarray, dx: np.ndarray) -> np.ndarray:
+    """``f_h`` at the end effector: :func:`operator_signal`, through the hand (:func:`hand_force`)
+    with ``hand.kind = "arm"`` unless the signal is a coupling."""
+    f = operator_signal(c, t, x, dx)
+    if c[7] != 0.0:
+        return hand_force(f, x, dx, c[_HEAD + 3 * f.shape[0]:_HEAD + 4 * f.shape[0]], c[8], c[9])
+    return f
+
+
+@njit(cache=True)
 def hand_force(f_star: np.ndarray, x: np.ndarray, dx: np.ndarray, rest: np.ndarray, b: float,
                k: float) -> np.ndarray:
     """``f_h = f* − b ẋ − k (x − x_rest)``: the intended force through the hand's damper and spring."""
