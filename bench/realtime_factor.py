@@ -37,8 +37,8 @@ AIM_TICK_ABA = 25.0  # issue 13: a whole tick <= 25 aba calls
 # (label, module holding the name the sites call, name): wrapped with a timer while the loop runs.
 PARTS = [
     ("compiled master step: law, plant, its pass (site_step.master_tick)", sites, "master_tick"),
-    ("compiled slave sensing (site_step.slave_sense)", sites, "slave_sense"),
-    ("compiled slave law, safety, plant, its 2 passes (site_step.slave_act)", sites, "slave_act"),
+    ("compiled slave step: sensors, estimators, law, safety, plant, its 2 passes (site_step.slave_tick)", sites,
+     "slave_tick"),
     ("MasterState built", sites, "MasterState"),
     ("SlaveState built", sites, "SlaveState"),
 ]

@@ -13,7 +13,7 @@ from teleop_lab.shared.blocks.channel import ChannelParams, DelayLine, direction
 from teleop_lab.shared.factory import delay_profile
 from teleop_lab.shared.messages import MasterState, SlaveState, SlaveTruth
 from teleop_lab.shared.scenario import Scenario, ScenarioError, load
-from teleop_lab.shared.site_step import master_tick, slave_act, slave_sense
+from teleop_lab.shared.site_step import master_tick, slave_tick
 from teleop_lab.shared.sites import MasterSite, SlaveSite
 
 
@@ -80,5 +80,5 @@ def warm_up() -> tuple[float, bool]:
     loop = build(scenario)
     for k in range(3):
         loop.step(k * scenario.dt)
-    compiled = any(sum(f.stats.cache_misses.values()) for f in (master_tick, slave_sense, slave_act))
+    compiled = any(sum(f.stats.cache_misses.values()) for f in (master_tick, slave_tick))
     return time.monotonic() - start, compiled

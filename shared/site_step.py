@@ -70,6 +70,18 @@ def slave_law(code: int, G: np.ndarray, c: np.ndarray, dt: float, X: np.ndarray,
 
 
 @njit(cache=True)
+def slave_restart(code: int, X: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """The slave law ``code``'s state after a hold, the slave at ``y`` (each law's ``slave_restart``)."""
+    if code == ismc.CODE:
+        return ismc.slave_restart(X, y)
+    if code == pd_controller.CODE:
+        return pd_controller.slave_restart(X, y)
+    if code == wave_controller.CODE:
+        return wave_controller.slave_restart(X, y)
+    return tdpa_controller.slave_restart(X, y)
+
+
+@njit(cache=True)
 def master_tick(code: int, G: np.ndarray, c: np.ndarray, dt: float, X: np.ndarray, q: np.ndarray, dq: np.ndarray,
                 ddq: np.ndarray, t: float, op_c: np.ndarray, P: np.ndarray, D: np.ndarray, hand_m: float,
                 chain: np.ndarray, has_remote: bool, r_q: np.ndarray, r_dq: np.ndarray, r_f_e: np.ndarray,
@@ -111,8 +123,10 @@ SENSE_FIELDS = (("y", "n"), ("f_e_true", "m"), ("f_e", "m"), ("dq_hat", "n"), ("
                 ("converged", "1"))
 #: The slave's outputs in the array of :func:`slave_act`.
 #: After the new state, the true pass at it, for the next tick.
-SLAVE_FIELDS = (("u", "n"), ("q_ref", "n"), ("tau_port", "n"), ("I_e", "n"), ("Omega", "n"), ("w", "w"),
+ACT_FIELDS = (("u", "n"), ("q_ref", "n"), ("tau_port", "n"), ("I_e", "n"), ("Omega", "n"), ("w", "w"),
                 ("e_in", "e"), ("e_out", "e"), ("q", "n"), ("dq", "n"), ("ddq", "n"), ("pass", "p"))
+#: The slave's outputs in the array of :func:`slave_tick`: what it sensed, then what it did.
+SLAVE_FIELDS = SENSE_FIELDS + ACT_FIELDS
 
 
 class Layout:
@@ -236,3 +250,39 @@ def slave_act(code: int, G: np.ndarray, c: np.ndarray, dt: float, XC: np.ndarray
     head = np.array([float(w.shape[0]), float(e_in.shape[0])])
     return np.concatenate((head, u, q_ref, tau_port, I_e, Omega, w, e_in, e_out, q1, dq1, ddq1,
                            state_pass(chain, q1, dq1)))
+
+
+@njit(cache=True)
+def slave_tick(code: int, G: np.ndarray, c: np.ndarray, dt: float, XC: np.ndarray, holding: bool, enter_hold: bool,
+               resume: bool, blend: float, q: np.ndarray, dq: np.ndarray, P: np.ndarray, encoder_noise: np.ndarray,
+               resolution: float, force_noise: np.ndarray, wall_normal: np.ndarray, wall_c: np.ndarray,
+               est_code: int, est_c: np.ndarray, XE: np.ndarray, base_c: np.ndarray, XB: np.ndarray,
+               chain_n: np.ndarray, D_n: np.ndarray, r_q: np.ndarray, r_dq: np.ndarray, r_ddq: np.ndarray,
+               r_f_e: np.ndarray, r_w: np.ndarray, r_e_in: np.ndarray, r_tau_h: np.ndarray, r_tau_f: np.ndarray,
+               q_cmd: np.ndarray, hold_c: np.ndarray, q_hold: np.ndarray, last_Omega: np.ndarray,
+               last_w: np.ndarray, last_e_in: np.ndarray, last_e_out: np.ndarray, y_prev: np.ndarray,
+               limits: np.ndarray, D: np.ndarray, chain: np.ndarray) -> np.ndarray:
+    """The slave's tick in one call: :func:`slave_sense`, the watchdog's state changes that need the
+    measurement, then :func:`slave_act`.
+
+    The site decides from the clock alone whether the link was lost; ``enter_hold`` (the hold
+    starts this tick) holds where the encoder reads (``q_hold``), ``resume`` (it ends) restarts
+    the law's state ``XC`` at the reading (:func:`slave_restart`) and starts the rate-limited
+    reference ``q_cmd`` from it; both in place. Returns :data:`SLAVE_FIELDS` after the header
+    ``(len w, len e_in)``.
+    """
+    n, m = q.shape[0], force_noise.shape[0]
+    sensed = slave_sense(q, dq, P, encoder_noise, resolution, force_noise, wall_normal, wall_c, est_code, est_c,
+                         XE, base_c, XB)
+    # In SENSE_FIELDS order.
+    y, f_e_true, f_e = sensed[0:n], sensed[n:n + m], sensed[n + m:n + 2 * m]
+    dq_hat, ddq_hat = sensed[n + 2 * m:2 * n + 2 * m], sensed[2 * n + 2 * m:3 * n + 2 * m]
+    if enter_hold:
+        q_hold[:] = y
+    if resume:
+        XC[:] = slave_restart(code, XC, y)
+        q_cmd[:] = y
+    act = slave_act(code, G, c, dt, XC, holding, blend, y, dq_hat, ddq_hat, f_e, chain_n, D_n, r_q, r_dq, r_ddq,
+                    r_f_e, r_w, r_e_in, r_tau_h, r_tau_f, q_cmd, hold_c, q_hold, last_Omega, last_w, last_e_in,
+                    last_e_out, y_prev, limits, P, D, chain, f_e_true, q, dq)
+    return np.concatenate((act[0:2], sensed, act[2:]))

@@ -40,19 +40,12 @@ from teleop_lab.shared.messages import MasterState, OperatorCommand, SlaveState,
 from teleop_lab.shared.rigid_body import pass_slices, state_pass
 from teleop_lab.shared.scenario import Scenario, ScenarioError
 from teleop_lab.shared.seeds import stream_seed
-from teleop_lab.shared.site_step import (
-    MASTER_FIELDS,
-    SENSE_FIELDS,
-    SLAVE_FIELDS,
-    Layout,
-    jumped,
-    master_tick,
-    slave_act,
-    slave_sense,
-)
+from teleop_lab.shared.site_step import MASTER_FIELDS, SLAVE_FIELDS, Layout, jumped, master_tick, slave_tick
 
 # An empty vector the compiled steps may take (writable: numba compiles read-only arrays apart).
 _NONE = np.zeros(0)
+# What a holding slave that never heard its master passes for the master message's 8 vectors.
+_NO_MASTER = (_NONE,) * 8
 _asarray = np.asarray
 
 class _PlantSite:
@@ -242,14 +235,14 @@ class SlaveSite(_PlantSite):
         # The accepted master message's q, dq, ddq, f_e_echo, w, e_in, tau_h, tau_f as arrays.
         self._r: tuple[np.ndarray, ...] = ()
         self._last_rx = -math.inf
-        self._q_cmd: np.ndarray | None = None  # the rate-limited reference actually tracked
+        # The rate-limited reference actually tracked (started from the reading when a hold ends).
+        self._q_cmd = y0.copy()
         self._y_prev = y0  # the last encoder reading: the braking's velocity (site_step.slave_act)
         self._resync: tuple[int, float] | None = None  # (seq, first arrival) of a run refused as stale
         zero = np.zeros(n)
         # What the law last reported (Ω, w, e_in, e_out): a hold keeps it.
         self._last: tuple[np.ndarray, ...] = (zero, _NONE, _NONE, _NONE)
-        self._sense_layout = Layout(SENSE_FIELDS, n, m, header=False)
-        self._act_layout = Layout(SLAVE_FIELDS, n, m)
+        self._layout = Layout(SLAVE_FIELDS, n, m)
         #: The ground truth of the last :meth:`step` (its evaluation output; None before the first).
         self.truth: SlaveTruth | None = None
 
@@ -328,42 +321,31 @@ class SlaveSite(_PlantSite):
         """One tick at site time ``t``: the message a real slave would publish; the simulator's
         truth of the same tick is left in :attr:`truth`.
 
-        Two compiled calls (:func:`shared.site_step.slave_sense`, then
-        :func:`shared.site_step.slave_act`), between them only the watchdog's bookkeeping, and two
-        passes over the rigid-body model, both inside the second call: the nominal model at the
-        measured position and estimated velocity (for the law and the hold), and the true model at
-        the new state (for the next tick's wall and plant).
+        One compiled call (:func:`shared.site_step.slave_tick`: the sensors and estimators, then the
+        law or the hold, the limits and the plant), before it only the watchdog's decision, which
+        needs the clock alone; two passes over the rigid-body model inside it: the nominal model at
+        the measured position and estimated velocity (for the law and the hold), and the true model
+        at the new state (for the next tick's wall and plant).
         """
-        x, cfg, law, est, r = self.x, self.scenario.slave, self.controller, self.estimator, self.robot
-        P, wall = self._pass, self.wall
-        sensed = slave_sense(x.q, x.dq, P, self.encoder.noise(), self.encoder.resolution,
-                             self.force_sensor.noise(), wall.n, wall.coefficients, est.code, est.coefficients, self.xe,
-                             self.baseline.coefficients, self.xb)
-        y, f_e_true, f_e, dq_hat, ddq_hat, dq_fd, converged = self._sense_layout.views(sensed)
-
+        x, cfg, law, est, r, wall = self.x, self.scenario.slave, self.controller, self.estimator, self.robot, self.wall
         ref = self._ref
         lost = ref is None or t - self._last_rx > cfg.watchdog_s
-        if lost and not self.hold:
-            self.hold, self._q_hold = True, y.copy()
+        enter_hold, resume = lost and not self.hold, not lost and self.hold
+        if enter_hold:
+            self.hold = True
             self.counters.holds += 1
-        elif not lost and self.hold:
+        elif resume:
             self.hold, self._resume_t = False, t
-            self.xc = law.restart(self.xc, y)
-        if self.hold:
-            rm = self._r or (_NONE,) * 8
-            q_cmd = self._q_cmd if self._q_cmd is not None else y.copy()
-        else:
-            rm = self._r
-            if self._q_cmd is None or self._resume_t == t:
-                # After a hold the tracked reference starts from where the slave stands.
-                self._q_cmd = y.copy() if self._resume_t == t else rm[0].copy()
-            q_cmd = self._q_cmd
         blend = (t - self._resume_t) / self.RESUME_S
         nominal = self.nominal
-        out = slave_act(law.code, law.G, law.c, self.scenario.dt, self.xc, self.hold, blend, y, dq_hat, ddq_hat, f_e,
-                        nominal.chain, nominal.D, *rm, q_cmd, self._hold_c, self._q_hold, *self._last, self._y_prev,
-                        self._limits, P, r.D, r.chain, f_e_true, x.q, x.dq)
-        u, q_ref, tau_port, I_e, Omega, w, e_in, e_out, q1, dq1, ddq1, self._pass = self._act_layout.views(out)
+        out = slave_tick(law.code, law.G, law.c, self.scenario.dt, self.xc, self.hold, enter_hold, resume, blend,
+                         x.q, x.dq, self._pass, self.encoder.noise(), self.encoder.resolution,
+                         self.force_sensor.noise(), wall.n, wall.coefficients, est.code, est.coefficients, self.xe,
+                         self.baseline.coefficients, self.xb, nominal.chain, nominal.D, *(self._r or _NO_MASTER),
+                         self._q_cmd, self._hold_c, self._q_hold, *self._last, self._y_prev, self._limits, r.D,
+                         r.chain)
+        (y, f_e_true, f_e, dq_hat, ddq_hat, dq_fd, converged, u, q_ref, tau_port, I_e, Omega, w, e_in, e_out, q1, dq1,
+         ddq1, self._pass) = self._layout.views(out)
         self._last = (Omega, w, e_in, e_out)
         self._y_prev = y
         converged = bool(converged[0])

@@ -67,9 +67,14 @@ class IsmcSlave:
         return np.zeros((2, self.robot.n))
 
     def restart(self, X: np.ndarray, y: np.ndarray) -> np.ndarray:
-        # The sliding-mode states restart from zero after a hold: their integrals refer to a
-        # reference the slave was not following.
-        return np.zeros_like(X)
+        return slave_restart(X, y)
+
+
+@njit(cache=True)
+def slave_restart(X: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """The law's state after a hold: the sliding-mode states restart from zero, their integrals
+    referred to a reference the slave was not following."""
+    return np.zeros_like(X)
 
 
 @njit(cache=True)

@@ -151,7 +151,13 @@ class PDSlave:
         return np.zeros((0, self.robot.n))
 
     def restart(self, X: np.ndarray, y: np.ndarray) -> np.ndarray:
-        return X
+        return slave_restart(X, y)
+
+
+@njit(cache=True)
+def slave_restart(X: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """The state after a hold: unchanged. The PD keeps no state across a hold."""
+    return X
 
 
 @njit(cache=True)

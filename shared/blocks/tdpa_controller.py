@@ -149,7 +149,13 @@ class TDPASlave(_TDPASide):
         return np.zeros((2, self.robot.n))
 
     def restart(self, X: np.ndarray, y: np.ndarray) -> np.ndarray:
-        return X
+        return slave_restart(X, y)
+
+
+@njit(cache=True)
+def slave_restart(X: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """The state after a hold: unchanged (the energies survive it, :class:`TDPASlave`)."""
+    return X
 
 
 @njit(cache=True)

@@ -188,9 +188,16 @@ class WaveSlave:
         return np.stack([np.array(y, float), np.zeros(len(y))])
 
     def restart(self, X: np.ndarray, y: np.ndarray) -> np.ndarray:
-        # After a hold the slave restarts from where it stands, not where the waves had left it,
-        # with an empty budget (what the correction dissipated before the hold is not spent after).
-        return self.initial_state(y)
+        return slave_restart(X, np.asarray(y, float))
+
+
+@njit(cache=True)
+def slave_restart(X: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """The state after a hold: from where the slave stands, not where the waves had left it, with
+    an empty budget (what the correction dissipated before the hold is not spent after)."""
+    out = np.zeros((2, y.shape[0]))
+    out[0] = y
+    return out
 
 
 @njit(cache=True)
