@@ -5,7 +5,9 @@ repeats measured in this one run, and is also given as a ratio to one Pinocchio 
 measured in the same run (these machines are noisy: compare ratios, not absolute figures across
 runs). Where a tick's time goes is measured on the real loop: each compiled site step (the
 rigid-body passes run inside them) and message constructor is wrapped with a timer while the loop
-runs, so the parts are the calls a tick really makes, with their real arguments.
+runs, so the parts are the calls a tick really makes, with their real arguments. Each compiled call
+is then split into its body (the same call repeated in a compiled loop) and the crossing from
+Python into compiled code and back (an empty compiled function with the same arguments).
 
     python bench/realtime_factor.py [--repeats 5] [--duration 10]
 """
@@ -18,10 +20,12 @@ import sys
 import time
 import timeit
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
+from numba import njit
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -87,6 +91,60 @@ def timed_parts(scenario_name: str, ticks: int) -> tuple[float, dict[str, float]
     return whole, {label: s / ticks * 1e6 for label, s in spent.items()}
 
 
+def _compiled_loop(f: Callable, n_args: int) -> Callable:
+    """A compiled loop that calls the compiled ``f`` ``N`` times with the same arguments."""
+    names = ", ".join(f"a{i}" for i in range(n_args))
+    src = (f"def repeat(N, {names}):\n    s = 0.0\n    for _ in range(N):\n        s += f({names})[0]\n"
+           "    return s\n")
+    env: dict = {"f": f}
+    exec(src, env)  # noqa: S102 - the source is the line above
+    return njit(env["repeat"])
+
+
+def _empty_call(n_args: int, first_array: int) -> Callable:
+    """A compiled function of ``n_args`` arguments that returns its argument ``first_array``."""
+    names = ", ".join(f"a{i}" for i in range(n_args))
+    env: dict = {}
+    exec(f"def empty({names}):\n    return a{first_array}\n", env)  # noqa: S102
+    return njit(env["empty"])
+
+
+def compiled_calls(repeats: int, n: int = 5000) -> list[tuple[str, int, int, float, float, float]]:
+    """Per compiled site step, with the arguments of a real tick: ``(name, arguments, arrays, µs
+    called from Python, µs of its body in a compiled loop, µs of an empty compiled call with the
+    same arguments)``. The arrays are copies: the loop's own state is not touched."""
+    captured: dict[str, tuple] = {}
+    originals = {name: getattr(sites, name) for name in ("master_tick", "slave_tick")}
+
+    def capture(name: str, f: Callable) -> Callable:
+        def recorded(*a: object) -> object:
+            captured[name] = a
+            return f(*a)
+        return recorded
+
+    for name, f in originals.items():
+        setattr(sites, name, capture(name, f))
+    try:
+        loop = build(load("paper-2dof-random", {"duration": 10.0}))
+        for k in range(300):
+            loop.step(k * 1e-3)
+    finally:
+        for name, f in originals.items():
+            setattr(sites, name, f)
+    out = []
+    for name, f in originals.items():
+        args = [a.copy() if isinstance(a, np.ndarray) else a for a in captured[name]]
+        arrays = [i for i, a in enumerate(args) if isinstance(a, np.ndarray)]
+        repeat, empty = _compiled_loop(f, len(args)), _empty_call(len(args), arrays[0])
+        repeat(1, *args)
+        empty(*args)
+        py = statistics.median(timeit.repeat(partial(f, *args), number=n, repeat=repeats)) / n * 1e6
+        body = statistics.median(timeit.repeat(partial(repeat, n, *args), number=1, repeat=repeats)) / n * 1e6
+        call = statistics.median(timeit.repeat(partial(empty, *args), number=n, repeat=repeats)) / n * 1e6
+        out.append((name, len(args), len(arrays), py, body, call))
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
@@ -146,6 +204,25 @@ def main() -> int:
         f"- Largest part: {max(part, key=part.get)} ({max(part.values()) / tick:.0%} of a tick); the Python "
         f"between the calls takes {rest / tick:.0%}.",
     ]
+    calls = compiled_calls(args.repeats)
+    lines += [
+        "",
+        "## The compiled calls: their bodies and the crossing into them",
+        "",
+        "Each compiled site step called from Python with the arguments of a real tick, the same call "
+        "repeated inside a compiled loop (its body alone), and an empty compiled function with the same "
+        "arguments that returns one of them (what crossing from Python into compiled code and back costs "
+        "with these arguments):",
+        "",
+        "| compiled step | arguments (arrays) | from Python (µs) | its body (µs) | an empty call with its "
+        "arguments (µs) |",
+        "|---|---|---|---|---|",
+    ]
+    lines += [f"| {name} | {k} ({a}) | {py:.2f} | {body:.2f} | {call:.2f} |" for name, k, a, py, body, call in calls]
+    py_all, body_all = sum(c[3] for c in calls), sum(c[4] for c in calls)
+    lines += ["", f"- Of the two calls' {py_all:.1f} µs from Python, their bodies take {body_all:.1f} µs "
+              f"({body_all / py_all:.0%}); the rest, {py_all - body_all:.1f} µs, is the crossing of their arguments "
+              "and result."]
     text = "\n".join(lines) + "\n"
     print(text)
     out = Path(__file__).resolve().parents[1] / "docs" / "bench-core.md"

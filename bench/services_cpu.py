@@ -347,6 +347,26 @@ def summary(rounds: list[tuple[dict, dict[str, dict]]]) -> list[str]:
     return rows
 
 
+def floor_against_aims(fl: dict) -> list[str]:
+    """Sentences for the aims the floor itself misses in this run: the minimal services' own
+    overruns and the spread of the minimal forwarder's one-way latency (p99 − p50, what a delay
+    error's p99 would be on that path with the median taken out). Empty when the floor meets both."""
+    ticks = sum(lp["ticks"] for lp in fl["loops"].values())
+    over = 100 * sum(lp["overruns"] for lp in fl["loops"].values()) / ticks if ticks else float("nan")
+    lat = fl["latency_ms"]
+    spread = pct(lat, 99) - pct(lat, 50)
+    out = []
+    if over > AIM_OVERRUNS_PCT:
+        out.append(f"The floor's own loops overran {over:.2f} % of their ticks, above the overrun aim "
+                   f"(≤ {AIM_OVERRUNS_PCT:g} %): on this host in this run the aim is below what a minimal "
+                   "1 kHz Python service reaches.")
+    if spread > AIM_DELAY_ERROR_MS:
+        out.append(f"The minimal forwarder's one-way latency spread by p99 − p50 = {spread:.3f} ms, "
+                   f"{spread / AIM_DELAY_ERROR_MS:.1f}× the delay error's aim (p99 ≤ {AIM_DELAY_ERROR_MS:g} ms): "
+                   "on this host in this run the aim is below what that path reaches.")
+    return out
+
+
 def report(fl: dict, runs: dict[str, dict], load0: float, load1: float, took: float) -> str:
     ref = floor_cpu(fl)
     fl_over = sum(lp["overruns"] for lp in fl["loops"].values()) / sum(lp["ticks"] for lp in fl["loops"].values())
@@ -368,6 +388,8 @@ def report(fl: dict, runs: dict[str, dict], load0: float, load1: float, took: fl
     lat = fl["latency_ms"]
     rows += ["", f"One-way latency site a → router → forwarder → router → here: p50 {fl_lat:.3f} ms, p99 "
              f"{pct(lat, 99):.3f} ms (n = {lat.size}).", ""]
+    if context := floor_against_aims(fl):
+        rows += [*context, ""]
     for title, run in runs.items():
         total = sum(run["cpu"].values())
         rows += [f"## {title}", "", f"| process | CPU (cores) | {' | '.join(GROUPS)} | floor it is held against | "

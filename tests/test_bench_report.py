@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bench.services_cpu import judged, measures
+from bench.services_cpu import floor_against_aims, judged, measures
 
 
 def test_an_aim_is_judged_on_every_round() -> None:
@@ -30,3 +30,15 @@ def test_each_service_is_held_against_its_own_rounds_floor() -> None:
     assert m["latency p50 ÷ forwarder's"] == (0.39 / 0.3, 1.3)
     assert m["delay error p99 at T = 0.25 s (ms)"][1] == 0.5
     assert "whole demo (cores)" not in measures(fl, run, headless=False)
+
+
+def test_the_report_says_where_the_floor_itself_misses_an_aim() -> None:
+    loops = {"site a": {"ticks": 1000, "overruns": 3}, "site b": {"ticks": 1000, "overruns": 5}}
+    quiet = {"loops": loops, "latency_ms": np.linspace(0.4, 0.6, 101)}
+    assert floor_against_aims(quiet) == []  # 0.40 % overruns, spread 0.198 ms: both under the aims
+    busy = {"loops": {"site a": {"ticks": 1000, "overruns": 9}, "site b": {"ticks": 1000, "overruns": 5}},
+            "latency_ms": np.concatenate([np.full(98, 0.5), [3.5, 3.5]])}
+    overrun, spread = floor_against_aims(busy)
+    assert "overran 0.70 %" in overrun
+    # 98 samples of 0.5 ms and 2 of 3.5: p99 (rank 98.01 of 0-99) 3.5, p50 0.5
+    assert "p99 − p50 = 3.000 ms, 6.0×" in spread
