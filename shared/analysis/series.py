@@ -29,7 +29,10 @@ class Recorder:
     """Collects each tick's master and slave messages and the slave's ground truth, and returns
     named arrays. A tick without truth (a record of a real robot) has NaN truth series."""
 
-    CHUNK = 2000
+    # Ticks per chunk. Small enough that a chunk's messages are still in the CPU's caches when they
+    # are stacked: paper-2dof-random in process, 20 s, stacking took 14.5 us a tick with 2000 and
+    # 7.5 with 100 (docs/bench-core.md has the run's realtime factor).
+    CHUNK = 100
 
     def __init__(self) -> None:
         self._t: list[float] = []
