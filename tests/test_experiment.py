@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from teleop_lab.shared.analysis.series import MASTER_FIELDS, SLAVE_FIELDS, Recorder
+from teleop_lab.shared.analysis.series import MASTER_FIELDS, SLAVE_FIELDS, Recorder, first_nonfinite
 from teleop_lab.shared.codec import encode, master_state_decoder, slave_state_decoder
 from teleop_lab.shared.experiment import run
 from teleop_lab.shared.loop import build
@@ -98,3 +98,13 @@ def test_the_series_are_the_message_fields_stacked_as_float64_from_arrays_and_de
         np.testing.assert_array_equal(b[name], want)
     # A record without the simulator's truth: NaN truth series of the right shapes.
     assert np.isnan(b["q_s"]).all() and b["q_s"].shape == a["q_s"].shape
+
+
+def test_the_earliest_non_finite_value_of_a_chunk_is_found_by_series_and_row() -> None:
+    chunk = {"t": np.arange(10.0), "q": np.zeros((10, 2)), "seq": np.arange(10), "hold": np.zeros(10, bool)}
+    assert first_nonfinite(chunk) is None
+    chunk["q"][6, 1] = np.nan
+    assert first_nonfinite(chunk) == ("q", 6)
+    chunk["t"][3] = np.inf
+    assert first_nonfinite(chunk) == ("t", 3)  # the earliest row wins, whatever the series
+    assert first_nonfinite({}) is None

@@ -94,6 +94,10 @@ def _truth(truths: list[SlaveTruth | None], slaves: list[SlaveState]) -> dict[st
 
 def first_nonfinite(chunk: dict[str, np.ndarray]) -> tuple[str, int] | None:
     """``(series, index)`` of the earliest non-finite value in a chunk, or None."""
+    numbers = [a.ravel() for a in chunk.values() if a.dtype != bool]
+    # One pass over the whole chunk first: a run checks every chunk and almost every one is finite.
+    if not numbers or np.isfinite(np.concatenate(numbers)).all():
+        return None
     best: tuple[str, int] | None = None
     for name, a in chunk.items():
         if a.dtype == bool:
