@@ -358,12 +358,12 @@ def floor_against_aims(fl: dict) -> list[str]:
     out = []
     if over > AIM_OVERRUNS_PCT:
         out.append(f"The floor's own loops overran {over:.2f} % of their ticks, above the overrun aim "
-                   f"(≤ {AIM_OVERRUNS_PCT:g} %): on this host in this run the aim is below what a minimal "
+                   f"(≤ {AIM_OVERRUNS_PCT:g} %): in this round the aim is below what a minimal "
                    "1 kHz Python service reaches.")
     if spread > AIM_DELAY_ERROR_MS:
         out.append(f"The minimal forwarder's one-way latency spread by p99 − p50 = {spread:.3f} ms, "
                    f"{spread / AIM_DELAY_ERROR_MS:.1f}× the delay error's aim (p99 ≤ {AIM_DELAY_ERROR_MS:g} ms): "
-                   "on this host in this run the aim is below what that path reaches.")
+                   "in this round the aim is below what that path reaches.")
     return out
 
 
