@@ -347,12 +347,17 @@ def summary(rounds: list[tuple[dict, dict[str, dict]]]) -> list[str]:
     return rows
 
 
+def floor_overrun_rate(fl: dict) -> float:
+    """The floor's minimal sites' overruns over their ticks, both sites together (NaN without ticks)."""
+    ticks = sum(lp["ticks"] for lp in fl["loops"].values())
+    return sum(lp["overruns"] for lp in fl["loops"].values()) / ticks if ticks else float("nan")
+
+
 def floor_against_aims(fl: dict) -> list[str]:
     """Sentences for the aims the floor itself misses in this run: the minimal services' own
     overruns and the spread of the minimal forwarder's one-way latency (p99 − p50, what a delay
     error's p99 would be on that path with the median taken out). Empty when the floor meets both."""
-    ticks = sum(lp["ticks"] for lp in fl["loops"].values())
-    over = 100 * sum(lp["overruns"] for lp in fl["loops"].values()) / ticks if ticks else float("nan")
+    over = 100 * floor_overrun_rate(fl)
     lat = fl["latency_ms"]
     spread = pct(lat, 99) - pct(lat, 50)
     out = []
@@ -369,7 +374,7 @@ def floor_against_aims(fl: dict) -> list[str]:
 
 def report(fl: dict, runs: dict[str, dict], load0: float, load1: float, took: float) -> str:
     ref = floor_cpu(fl)
-    fl_over = sum(lp["overruns"] for lp in fl["loops"].values()) / sum(lp["ticks"] for lp in fl["loops"].values())
+    fl_over = floor_overrun_rate(fl)
     fl_p99 = max(lp["p99_ms"] for lp in fl["loops"].values())
     fl_lat = pct(fl["latency_ms"], 50)
     cores = os.cpu_count() or 1

@@ -22,7 +22,7 @@ from teleop_lab.shared.blocks.environment import wall_force
 from teleop_lab.shared.blocks.law import MASTER_OUT, SLAVE_OUT
 from teleop_lab.shared.blocks.limits import limit_torque
 from teleop_lab.shared.blocks.observer import FINITE_DIFFERENCE, estimate
-from teleop_lab.shared.blocks.operator import hand_inertia, operator_force
+from teleop_lab.shared.blocks.operator import hand_inertia, operator_force, task_axes
 from teleop_lab.shared.blocks.plant import semi_implicit_euler
 from teleop_lab.shared.blocks.sensors import encoder_reading, force_reading
 from teleop_lab.shared.blocks.smallmat import mtv
@@ -99,7 +99,7 @@ def master_tick(code: int, G: np.ndarray, c: np.ndarray, dt: float, X: np.ndarra
     The law's state ``X`` is updated in place; everything else comes back in one array
     (:data:`MASTER_FIELDS`, after the header ``(len w, len e_in)``).
     """
-    M, nle, g, x, dx, J = unpack(P, q.shape[0], int(op_c[10]))
+    M, nle, g, x, dx, J = unpack(P, q.shape[0], task_axes(op_c))
     f_h = operator_force(op_c, t, x, dx)
     h = nle + D * dq
     X1, u, tau_h, tau_f, ddq_ref, tau_port, f_fb, w, e_in, e_out = master_law(
@@ -118,7 +118,7 @@ def master_tick(code: int, G: np.ndarray, c: np.ndarray, dt: float, X: np.ndarra
 MASTER_FIELDS = (("f_h", "m"), ("u", "n"), ("tau_h", "n"), ("tau_f", "n"), ("ddq_ref", "n"), ("tau_port", "n"),
                  ("f_fb", "m"), ("w", "w"), ("e_in", "e"), ("e_out", "e"), ("q", "n"), ("dq", "n"), ("ddq", "n"),
                  ("pass", "p"))
-#: The slave's sensed values in the array of :func:`slave_sense`.
+#: The slave's sensed values, as :func:`slave_sense` returns them.
 SENSE_FIELDS = (("y", "n"), ("f_e_true", "m"), ("f_e", "m"), ("dq_hat", "n"), ("ddq_hat", "n"), ("dq_fd", "n"),
                 ("converged", "1"))
 #: The slave's outputs in the array of :func:`slave_act`.
@@ -133,14 +133,14 @@ class Layout:
     """Where each field of a compiled step's output array lies, for one site (``n`` joints, ``m``
     task axes); :meth:`views` makes the slices once per size of the law's wave and energy vectors."""
 
-    def __init__(self, fields: tuple[tuple[str, str], ...], n: int, m: int, header: bool = True) -> None:
-        self.fields, self.n, self.m, self.header = fields, n, m, header
+    def __init__(self, fields: tuple[tuple[str, str], ...], n: int, m: int) -> None:
+        self.fields, self.n, self.m = fields, n, m
         # Per size of the wave and energy vectors, all the slices of one output array.
         self._getters: dict[tuple[int, int], Callable[[np.ndarray], tuple[np.ndarray, ...]]] = {}
 
     def slices(self, w: int, e: int) -> tuple[slice, ...]:
         sizes = {"n": self.n, "m": self.m, "1": 1, "w": w, "e": e, "p": pass_size(self.n, self.m)}
-        at, parts = (2 if self.header else 0), []
+        at, parts = 2, []  # after the header (len w, len e_in)
         for _, size in self.fields:
             parts.append(slice(at, at + sizes[size]))
             at += sizes[size]
@@ -148,7 +148,7 @@ class Layout:
 
     def views(self, out: np.ndarray) -> tuple[np.ndarray, ...]:
         """The fields of one output array as views (no copies), in ``fields`` order."""
-        key = (int(out[0]), int(out[1])) if self.header else (0, 0)
+        key = (int(out[0]), int(out[1]))
         getter = self._getters.get(key)
         if getter is None:
             # All the slices in one C call (a third less than slicing them one by one in Python).
@@ -168,10 +168,11 @@ def jumped(q: np.ndarray, q_last: np.ndarray, v_max: np.ndarray, span: float) ->
 @njit(cache=True)
 def slave_sense(q: np.ndarray, dq: np.ndarray, P: np.ndarray, encoder_noise: np.ndarray, resolution: float,
                 force_noise: np.ndarray, wall_normal: np.ndarray, wall_c: np.ndarray, est_code: int,
-                est_c: np.ndarray, XE: np.ndarray, base_c: np.ndarray, XB: np.ndarray) -> np.ndarray:
+                est_c: np.ndarray, XE: np.ndarray, base_c: np.ndarray, XB: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """What the slave's sensors and estimators make of the true state: the wall's force on the
     true pass ``P``, the encoder ``y``, the force sensor, the estimator and the finite-difference
-    baseline (their states ``XE``, ``XB`` updated in place). Returns :data:`SENSE_FIELDS`."""
+    baseline (their states ``XE``, ``XB`` updated in place). Returns the :data:`SENSE_FIELDS`."""
     _, _, _, x, _, J = unpack(P, q.shape[0], force_noise.shape[0])
     f_e_true = wall_force(wall_normal, wall_c, x, J, dq)
     y = encoder_reading(q, encoder_noise, resolution)
@@ -180,7 +181,7 @@ def slave_sense(q: np.ndarray, dq: np.ndarray, P: np.ndarray, encoder_noise: np.
     XB1, _, dq_fd, _, _ = estimate(FINITE_DIFFERENCE, base_c, XB, y)
     XE[:] = XE1
     XB[:] = XB1
-    return np.concatenate((y, f_e_true, f_e, dq_hat, ddq_hat, dq_fd, np.array([1.0 if converged else 0.0])))
+    return y, f_e_true, f_e, dq_hat, ddq_hat, dq_fd, np.array([1.0 if converged else 0.0])
 
 
 @njit(cache=True)
@@ -271,12 +272,8 @@ def slave_tick(code: int, G: np.ndarray, c: np.ndarray, dt: float, XC: np.ndarra
     reference ``q_cmd`` from it; both in place. Returns :data:`SLAVE_FIELDS` after the header
     ``(len w, len e_in)``.
     """
-    n, m = q.shape[0], force_noise.shape[0]
-    sensed = slave_sense(q, dq, P, encoder_noise, resolution, force_noise, wall_normal, wall_c, est_code, est_c,
-                         XE, base_c, XB)
-    # In SENSE_FIELDS order.
-    y, f_e_true, f_e = sensed[0:n], sensed[n:n + m], sensed[n + m:n + 2 * m]
-    dq_hat, ddq_hat = sensed[n + 2 * m:2 * n + 2 * m], sensed[2 * n + 2 * m:3 * n + 2 * m]
+    y, f_e_true, f_e, dq_hat, ddq_hat, dq_fd, converged = slave_sense(
+        q, dq, P, encoder_noise, resolution, force_noise, wall_normal, wall_c, est_code, est_c, XE, base_c, XB)
     if enter_hold:
         q_hold[:] = y
     if resume:
@@ -285,4 +282,4 @@ def slave_tick(code: int, G: np.ndarray, c: np.ndarray, dt: float, XC: np.ndarra
     act = slave_act(code, G, c, dt, XC, holding, blend, y, dq_hat, ddq_hat, f_e, chain_n, D_n, r_q, r_dq, r_ddq,
                     r_f_e, r_w, r_e_in, r_tau_h, r_tau_f, q_cmd, hold_c, q_hold, last_Omega, last_w, last_e_in,
                     last_e_out, y_prev, limits, P, D, chain, f_e_true, q, dq)
-    return np.concatenate((act[0:2], sensed, act[2:]))
+    return np.concatenate((act[0:2], y, f_e_true, f_e, dq_hat, ddq_hat, dq_fd, converged, act[2:]))

@@ -75,8 +75,8 @@ class StatelessMaster:
 class SlaveLaw(Protocol):
     """Slave block: ``dq``/``ddq`` of its step are the estimator's, never the simulator's.
 
-    ``restart`` gives the state to resume with after a watchdog hold (the site calls it when
-    master messages return): a law chooses what survives the hold.
+    What survives a watchdog hold is the law's compiled ``slave_restart(X, y)`` (each law's module;
+    :func:`shared.site_step.slave_restart` dispatches on ``code`` when master messages return).
     """
 
     code: int
@@ -84,5 +84,3 @@ class SlaveLaw(Protocol):
     c: np.ndarray
 
     def initial_state(self, y: np.ndarray) -> np.ndarray: ...
-
-    def restart(self, X: np.ndarray, y: np.ndarray) -> np.ndarray: ...

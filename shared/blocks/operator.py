@@ -168,10 +168,16 @@ _HEAD = 12  # scalars before the vectors in ``coefficients`` (Operator._pack)
 
 
 @njit(cache=True)
+def task_axes(c: np.ndarray) -> int:
+    """The operator's task-space dimension ``m`` (``c``: :attr:`Operator.coefficients`)."""
+    return int(c[10])
+
+
+@njit(cache=True)
 def _unpack(c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
                                     np.ndarray]:
     """``A, phase, target, rest`` (m each), the random signal's ``f`` (k) and ``w, φ`` (m × k)."""
-    m, k = int(c[10]), int(c[11])
+    m, k = task_axes(c), int(c[11])
     at = _HEAD
     A, phase, target, rest = c[at:at + m], c[at + m:at + 2 * m], c[at + 2 * m:at + 3 * m], c[at + 3 * m:at + 4 * m]
     at += 4 * m
@@ -217,7 +223,7 @@ def operator_force(c: np.ndarray, t: float, x: np.ndarray, dx: np.ndarray) -> np
     with ``hand.kind = "arm"`` unless the signal is a coupling."""
     f = operator_signal(c, t, x, dx)
     if c[7] != 0.0:
-        return hand_force(f, x, dx, c[_HEAD + 3 * f.shape[0]:_HEAD + 4 * f.shape[0]], c[8], c[9])
+        return hand_force(f, x, dx, _unpack(c)[3], c[8], c[9])
     return f
 
 

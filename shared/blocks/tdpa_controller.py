@@ -148,9 +148,6 @@ class TDPASlave(_TDPASide):
     def initial_state(self, y: np.ndarray) -> np.ndarray:
         return np.zeros((2, self.robot.n))
 
-    def restart(self, X: np.ndarray, y: np.ndarray) -> np.ndarray:
-        return slave_restart(X, y)
-
 
 @njit(cache=True)
 def slave_restart(X: np.ndarray, y: np.ndarray) -> np.ndarray:

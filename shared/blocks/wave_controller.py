@@ -185,10 +185,9 @@ class WaveSlave:
         self.c = _vector_gains(params)
 
     def initial_state(self, y: np.ndarray) -> np.ndarray:
-        return np.stack([np.array(y, float), np.zeros(len(y))])
-
-    def restart(self, X: np.ndarray, y: np.ndarray) -> np.ndarray:
-        return slave_restart(X, np.asarray(y, float))
+        # It starts as it restarts after a hold: where the slave stands, with an empty budget.
+        y = np.asarray(y, float)
+        return slave_restart(np.zeros((2, y.shape[0])), y)
 
 
 @njit(cache=True)
